@@ -1,1 +1,508 @@
-//! To be written (see rmbp.rs).
+//! The RMBP graph of compatible and incompatible matches (paper section 4.1, eqs. 1-4).
+//!
+//! Nodes are matches `c_i = (p_i, q_i)`; `points_source[i] = p_i`, `points_target[i] = q_i`.
+//! Ranks are the site ranks of [`crate::neighbors`] (distinct positions, ties by index; matches at
+//! the same position are coincident: closer than any rank, never far). Write
+//! `near_C(i, j)` for "in cloud C, `j`'s point is coincident with `i`'s or `rank(i, j) < k`".
+//!
+//! * **Compatible** (`F+`):
+//!   - authors' reading (`mutual = false`, the default): `j` is among `i`'s k nearest in *both*
+//!     clouds, or `i` among `j`'s in both: `(near_S(i,j) ∧ near_T(i,j)) ∨ (near_S(j,i) ∧ near_T(j,i))`;
+//!   - paper's reading (`mutual = true`, eqs. 1 ∧ 2): mutual k-NN in both clouds,
+//!     `near_S(i,j) ∧ near_S(j,i) ∧ near_T(i,j) ∧ near_T(j,i)`.
+//! * **Incompatible** (`F-`): close in one cloud and far in the other (eqs. 3/4):
+//!   `(close_S ∧ far_T) ∨ (close_T ∧ far_S)`, where `close_C` is `near_C(i,j) ∨ near_C(j,i)` in the
+//!   authors' reading and `near_C(i,j) ∧ near_C(j,i)` in the paper's, and
+//!   `far_C = min(rank(i,j), rank(j,i)) > l` (never for coincident points), tested with the
+//!   per-site `r_l` thresholds of [`crate::neighbors::far_thresholds`] (exact or estimated).
+//!   Since `l >= k`, no pair is both compatible and incompatible.
+//!
+//! Consequences for repeated points: two matches sharing a source point are close in the source
+//! cloud; they are compatible when their targets are near each other (rank < k), incompatible when
+//! the targets are far apart (rank > l), and unrelated in between. A point repeated many times is
+//! one site, so it occupies one slot of its neighbours' k-NN lists.
+//!
+//! **Caps.** Each node ranks its candidate edges, compatible ones by `|p_i - p_j|^2 + |q_i - q_j|^2`,
+//! incompatible ones by the squared distance in the cloud where the pair is close (ties by the other
+//! node's index), and selects the first `max_compatible` / `max_incompatible`. An edge is kept when
+//! *both* endpoints select it, so every degree is at most `max_compatible + max_incompatible` and the
+//! result does not depend on processing order.
+//!
+//! **Storage.** CSR over directed edge slots: for node `i` the slots
+//! `offsets[i]..offsets[i+1]` hold its neighbours (ascending), each with the kind of the edge and
+//! the slot index of the opposite direction (`reverse`), 9 bytes per directed edge. Memory is
+//! O(N x edges per node); the per-node candidate scan is O(Σ multiplicity of the 2(k+1) sites
+//! around a node plus their reverse lists), i.e. O(k) without repeated points.
+
+use crate::neighbors::{dist2, far_thresholds, knn_lists, FarMethod, FarThresholds, KnnLists, SiteTree, Sites};
+use crate::Point3;
+use rayon::prelude::*;
+
+/// Parameters of [`build_graph`], already resolved (no `None`s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GraphParams {
+    /// Neighbourhood size for "near" (rank < k), at least 1.
+    pub k: usize,
+    /// Rank beyond which two points are far (rank > l).
+    pub l: usize,
+    /// Cap on compatible edges per node.
+    pub max_compatible: usize,
+    /// Cap on incompatible edges per node.
+    pub max_incompatible: usize,
+    /// The paper's mutual reading (`true`) or the authors' code's (`false`).
+    pub mutual: bool,
+    /// How `r_l` is computed.
+    pub far: FarMethod,
+}
+
+/// The RMBP graph in CSR form.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatchGraph {
+    /// Slot offsets per node (length N + 1).
+    pub offsets: Vec<u32>,
+    /// Neighbour of each directed slot; ascending within a node.
+    pub neighbors: Vec<u32>,
+    /// For slot `e` = (i, j): the slot (j, i).
+    pub reverse: Vec<u32>,
+    /// Whether the edge of each slot is compatible (`F+`) or incompatible (`F-`).
+    pub compatible: Vec<bool>,
+    /// Undirected compatible edges.
+    pub num_compatible: usize,
+    /// Undirected incompatible edges.
+    pub num_incompatible: usize,
+    /// Largest node degree.
+    pub max_degree: usize,
+    /// Whether the far test used exact `r_l` in both clouds.
+    pub far_exact: bool,
+}
+
+impl MatchGraph {
+    /// Number of nodes.
+    pub fn len(&self) -> usize {
+        self.offsets.len() - 1
+    }
+
+    /// Whether the graph has no nodes.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The slot range of node `i`.
+    #[inline]
+    pub fn slots(&self, i: usize) -> std::ops::Range<usize> {
+        self.offsets[i] as usize..self.offsets[i + 1] as usize
+    }
+
+    /// The undirected edges `(i, j, compatible)` with `i < j`, sorted.
+    pub fn edges(&self) -> Vec<(u32, u32, bool)> {
+        let mut out = Vec::new();
+        for i in 0..self.len() {
+            for e in self.slots(i) {
+                let j = self.neighbors[e];
+                if (i as u32) < j {
+                    out.push((i as u32, j, self.compatible[e]));
+                }
+            }
+        }
+        out
+    }
+
+    /// Builds the CSR form from undirected edges (each pair once, `i != j`, no duplicates).
+    pub fn from_edges(n: usize, edges: &[(u32, u32, bool)]) -> MatchGraph {
+        let mut rows: Vec<Vec<(u32, bool)>> = vec![Vec::new(); n];
+        for &(i, j, c) in edges {
+            assert!(i != j && (i as usize) < n && (j as usize) < n, "bad edge ({i}, {j})");
+            rows[i as usize].push((j, c));
+            rows[j as usize].push((i, c));
+        }
+        for r in &mut rows {
+            r.sort_unstable();
+            r.dedup();
+        }
+        from_rows(&rows, true)
+    }
+}
+
+/// CSR from sorted per-node rows (symmetric).
+fn from_rows(rows: &[Vec<(u32, bool)>], far_exact: bool) -> MatchGraph {
+    let n = rows.len();
+    let mut offsets = Vec::with_capacity(n + 1);
+    offsets.push(0u32);
+    let mut total = 0usize;
+    for r in rows {
+        total += r.len();
+        offsets.push(u32::try_from(total).expect("more than 2^32 directed edges"));
+    }
+    let mut neighbors = Vec::with_capacity(total);
+    let mut compatible = Vec::with_capacity(total);
+    for r in rows {
+        for &(j, c) in r {
+            neighbors.push(j);
+            compatible.push(c);
+        }
+    }
+    finish(offsets, neighbors, compatible, far_exact)
+}
+
+/// Reverse slots and counts.
+fn finish(offsets: Vec<u32>, neighbors: Vec<u32>, compatible: Vec<bool>, far_exact: bool) -> MatchGraph {
+    let n = offsets.len() - 1;
+    let mut reverse = vec![0u32; neighbors.len()];
+    // Per node i: for each slot (i, j), find i in j's (sorted) row.
+    let rev_rows: Vec<(usize, Vec<u32>)> = (0..n)
+        .into_par_iter()
+        .with_min_len(1024)
+        .map(|i| {
+            let row = offsets[i] as usize..offsets[i + 1] as usize;
+            let v = row
+                .map(|e| {
+                    let j = neighbors[e] as usize;
+                    let jr = &neighbors[offsets[j] as usize..offsets[j + 1] as usize];
+                    let pos = jr.binary_search(&(i as u32)).expect("graph rows must be symmetric");
+                    offsets[j] + pos as u32
+                })
+                .collect();
+            (offsets[i] as usize, v)
+        })
+        .collect();
+    for (start, v) in rev_rows {
+        reverse[start..start + v.len()].copy_from_slice(&v);
+    }
+    let num_compatible = compatible.iter().filter(|&&c| c).count() / 2;
+    let num_incompatible = (neighbors.len() / 2) - num_compatible;
+    let max_degree = (0..n).map(|i| (offsets[i + 1] - offsets[i]) as usize).max().unwrap_or(0);
+    MatchGraph { offsets, neighbors, reverse, compatible, num_compatible, num_incompatible, max_degree, far_exact }
+}
+
+/// One cloud's neighbourhood structure.
+struct Cloud<'a> {
+    points: &'a [Point3],
+    sites: &'a Sites,
+    knn: KnnLists,
+    far: FarThresholds,
+}
+
+impl Cloud<'_> {
+    /// `near_C(i, j)`: coincident or rank(i, j) < k.
+    #[inline]
+    fn near(&self, i: usize, j: usize) -> bool {
+        let (a, b) = (self.sites.site_of[i], self.sites.site_of[j]);
+        a == b || self.knn.contains(a, b)
+    }
+
+    /// `min(rank(i, j), rank(j, i)) > l`.
+    #[inline]
+    fn far(&self, i: usize, j: usize, d2: f64) -> bool {
+        let (a, b) = (self.sites.site_of[i], self.sites.site_of[j]);
+        a != b && self.far.is_far(a, b, d2) && self.far.is_far(b, a, d2)
+    }
+
+    /// Pushes every match whose site is `i`'s site, in its k-NN list or in its reverse list.
+    fn candidates(&self, i: usize, out: &mut Vec<u32>) {
+        let a = self.sites.site_of[i];
+        out.extend_from_slice(self.sites.members_of(a));
+        for &b in self.knn.of(a).iter().chain(self.knn.reverse_of(a)) {
+            out.extend_from_slice(self.sites.members_of(b));
+        }
+    }
+}
+
+/// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
+/// selection key; `None` unrelated.
+#[inline]
+fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, i: usize, j: usize) -> Option<(bool, f64)> {
+    let (s_ij, s_ji, t_ij, t_ji) = (s.near(i, j), s.near(j, i), t.near(i, j), t.near(j, i));
+    let ds = dist2(&s.points[i], &s.points[j]);
+    let dt = dist2(&t.points[i], &t.points[j]);
+    let (close_s, close_t, compat) = if mutual {
+        let (cs, ct) = (s_ij && s_ji, t_ij && t_ji);
+        (cs, ct, cs && ct)
+    } else {
+        (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
+    };
+    if compat {
+        Some((true, ds + dt))
+    } else if close_s && t.far(i, j, dt) {
+        Some((false, ds))
+    } else if close_t && s.far(i, j, ds) {
+        Some((false, dt))
+    } else {
+        None
+    }
+}
+
+/// Builds the graph over matches `points_source[i] <-> points_target[i]` (equal lengths, finite).
+pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &GraphParams) -> MatchGraph {
+    assert_eq!(points_source.len(), points_target.len());
+    let n = points_source.len();
+    let (ss, st) = rayon::join(|| Sites::new(points_source), || Sites::new(points_target));
+    let make = |sites: &Sites| -> (KnnLists, FarThresholds) {
+        let tree = SiteTree::new(&sites.positions);
+        let knn = knn_lists(&tree, params.k);
+        let far = far_thresholds(&tree, params.l, params.far);
+        (knn, far)
+    };
+    let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
+    let far_exact = far_s.exact && far_t.exact;
+    let s = Cloud { points: points_source, sites: &ss, knn: knn_s, far: far_s };
+    let t = Cloud { points: points_target, sites: &st, knn: knn_t, far: far_t };
+
+    // Pass 1: each node's selection, encoded (j << 1) | compatible, ascending.
+    struct Scratch {
+        cand: Vec<u32>,
+        comp: Vec<(f64, u32)>,
+        inc: Vec<(f64, u32)>,
+    }
+    let selections: Vec<Vec<u64>> = (0..n)
+        .into_par_iter()
+        .with_min_len(256)
+        .map_init(
+            || Scratch { cand: Vec::new(), comp: Vec::new(), inc: Vec::new() },
+            |scr, i| {
+                scr.cand.clear();
+                s.candidates(i, &mut scr.cand);
+                t.candidates(i, &mut scr.cand);
+                scr.cand.sort_unstable();
+                scr.cand.dedup();
+                scr.comp.clear();
+                scr.inc.clear();
+                for &j in &scr.cand {
+                    if j as usize == i {
+                        continue;
+                    }
+                    match relation(&s, &t, params.mutual, i, j as usize) {
+                        Some((true, key)) => scr.comp.push((key, j)),
+                        Some((false, key)) => scr.inc.push((key, j)),
+                        None => {}
+                    }
+                }
+                let by_key = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+                let keep = |v: &mut Vec<(f64, u32)>, cap: usize| {
+                    if v.len() > cap {
+                        if cap > 0 {
+                            v.select_nth_unstable_by(cap - 1, by_key);
+                        }
+                        v.truncate(cap);
+                    }
+                };
+                keep(&mut scr.comp, params.max_compatible);
+                keep(&mut scr.inc, params.max_incompatible);
+                let mut sel: Vec<u64> = scr
+                    .comp
+                    .iter()
+                    .map(|&(_, j)| ((j as u64) << 1) | 1)
+                    .chain(scr.inc.iter().map(|&(_, j)| (j as u64) << 1))
+                    .collect();
+                sel.sort_unstable();
+                sel
+            },
+        )
+        .collect();
+
+    // Pass 2: keep an edge when both endpoints selected it.
+    let rows: Vec<Vec<(u32, bool)>> = (0..n)
+        .into_par_iter()
+        .with_min_len(256)
+        .map(|i| {
+            selections[i]
+                .iter()
+                .filter(|&&code| {
+                    let j = (code >> 1) as usize;
+                    let back = ((i as u64) << 1) | (code & 1);
+                    selections[j].binary_search(&back).is_ok()
+                })
+                .map(|&code| ((code >> 1) as u32, code & 1 == 1))
+                .collect()
+        })
+        .collect();
+    drop(selections);
+    from_rows(&rows, far_exact)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^ (z >> 31)
+        }
+        fn uniform(&mut self) -> f64 {
+            (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn below(&mut self, n: usize) -> usize {
+            (self.next() % n as u64) as usize
+        }
+    }
+
+    /// O(N^2) construction of the same definition with brute-force ranks.
+    fn brute_graph(ps: &[Point3], pt: &[Point3], p: &GraphParams) -> Vec<(u32, u32, bool)> {
+        let n = ps.len();
+        // Site-level ranks by sorting.
+        let ranks = |pts: &[Point3]| -> (Vec<u32>, Vec<Vec<usize>>) {
+            let sites = Sites::new(pts);
+            let sn = sites.len();
+            let mut rank = vec![vec![usize::MAX; sn]; sn];
+            for a in 0..sn {
+                let mut others: Vec<(f64, usize)> =
+                    (0..sn).filter(|&b| b != a).map(|b| (dist2(&sites.positions[a], &sites.positions[b]), b)).collect();
+                others.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+                for (r, &(_, b)) in others.iter().enumerate() {
+                    rank[a][b] = r;
+                }
+            }
+            (sites.site_of.clone(), rank)
+        };
+        let (so, rs) = ranks(ps);
+        let (to, rt) = ranks(pt);
+        let near = |site: &Vec<u32>, rank: &Vec<Vec<usize>>, i: usize, j: usize| {
+            let (a, b) = (site[i] as usize, site[j] as usize);
+            a == b || rank[a][b] < p.k
+        };
+        let far = |site: &Vec<u32>, rank: &Vec<Vec<usize>>, i: usize, j: usize| {
+            let (a, b) = (site[i] as usize, site[j] as usize);
+            a != b && rank[a][b].min(rank[b][a]) > p.l
+        };
+        let mut comp: Vec<Vec<(f64, u32)>> = vec![Vec::new(); n];
+        let mut inc: Vec<Vec<(f64, u32)>> = vec![Vec::new(); n];
+        for i in 0..n {
+            for j in 0..n {
+                if i == j {
+                    continue;
+                }
+                let (s_ij, s_ji) = (near(&so, &rs, i, j), near(&so, &rs, j, i));
+                let (t_ij, t_ji) = (near(&to, &rt, i, j), near(&to, &rt, j, i));
+                let (cs, ct, c) = if p.mutual {
+                    (s_ij && s_ji, t_ij && t_ji, s_ij && s_ji && t_ij && t_ji)
+                } else {
+                    (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
+                };
+                let ds = dist2(&ps[i], &ps[j]);
+                let dt = dist2(&pt[i], &pt[j]);
+                if c {
+                    comp[i].push((ds + dt, j as u32));
+                } else if cs && far(&to, &rt, i, j) {
+                    inc[i].push((ds, j as u32));
+                } else if ct && far(&so, &rs, i, j) {
+                    inc[i].push((dt, j as u32));
+                }
+            }
+        }
+        let mut sel: Vec<Vec<(u32, bool)>> = vec![Vec::new(); n];
+        for i in 0..n {
+            comp[i].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            inc[i].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            sel[i].extend(comp[i].iter().take(p.max_compatible).map(|x| (x.1, true)));
+            sel[i].extend(inc[i].iter().take(p.max_incompatible).map(|x| (x.1, false)));
+        }
+        let mut edges = Vec::new();
+        for i in 0..n {
+            for &(j, c) in &sel[i] {
+                if (i as u32) < j && sel[j as usize].contains(&(i as u32, c)) {
+                    edges.push((i as u32, j, c));
+                }
+            }
+        }
+        edges.sort();
+        edges
+    }
+
+    fn random_matches(rng: &mut Rng, n: usize, grid: bool, dup: bool) -> (Vec<Point3>, Vec<Point3>) {
+        let mut pt = |rng: &mut Rng| -> Point3 {
+            if grid {
+                [rng.below(4) as f64, rng.below(4) as f64, rng.below(3) as f64]
+            } else {
+                [rng.uniform(), rng.uniform(), rng.uniform()]
+            }
+        };
+        let mut ps = Vec::new();
+        let mut qs = Vec::new();
+        for i in 0..n {
+            // Half of the matches are "inliers" (target = shifted source), the rest random.
+            let p = if dup && i > 0 && rng.below(4) == 0 { ps[rng.below(i)] } else { pt(rng) };
+            let q = if rng.below(2) == 0 { [p[0] + 5.0, p[1], p[2]] } else { pt(rng) };
+            ps.push(p);
+            qs.push(q);
+        }
+        (ps, qs)
+    }
+
+    #[test]
+    fn graph_matches_brute_force() {
+        let mut rng = Rng(17);
+        for trial in 0..40 {
+            let n = 2 + rng.below(120);
+            let (ps, qs) = random_matches(&mut rng, n, trial % 3 == 0, trial % 2 == 0);
+            let k = 1 + rng.below(6);
+            let l = (k + rng.below(40)).min(n - 1).max(k);
+            for mutual in [false, true] {
+                let params = GraphParams {
+                    k,
+                    l,
+                    max_compatible: 1 + rng.below(8),
+                    max_incompatible: 1 + rng.below(20),
+                    mutual,
+                    far: FarMethod::Exact,
+                };
+                let g = build_graph(&ps, &qs, &params);
+                let want = brute_graph(&ps, &qs, &params);
+                assert_eq!(g.edges(), want, "trial {trial} n {n} {params:?}");
+                assert!(g.far_exact);
+                for e in 0..g.neighbors.len() {
+                    let r = g.reverse[e] as usize;
+                    assert_eq!(g.reverse[r] as usize, e);
+                    assert_eq!(g.compatible[r], g.compatible[e]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_far_with_small_cloud_is_exact() {
+        let mut rng = Rng(23);
+        let (ps, qs) = random_matches(&mut rng, 300, false, true);
+        let exact = GraphParams { k: 5, l: 100, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact };
+        let sampled = GraphParams { far: FarMethod::Sampled { q: 16, exact_below: 1000, seed: 3 }, ..exact };
+        assert_eq!(build_graph(&ps, &qs, &exact), build_graph(&ps, &qs, &sampled));
+    }
+
+    #[test]
+    fn heavy_duplicates_do_not_crowd_out_neighbours() {
+        // One source point repeated 50 times (different random targets) next to a line of inliers.
+        let mut ps: Vec<Point3> = Vec::new();
+        let mut qs: Vec<Point3> = Vec::new();
+        let mut rng = Rng(5);
+        for i in 0..60 {
+            ps.push([i as f64 * 0.1, 0.0, 0.0]);
+            qs.push([i as f64 * 0.1 + 3.0, 1.0, 0.0]);
+        }
+        for _ in 0..50 {
+            ps.push([0.05, 0.0, 0.0]);
+            qs.push([rng.uniform() * 20.0, rng.uniform() * 20.0, 0.0]);
+        }
+        let params = GraphParams { k: 3, l: 20, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact };
+        let g = build_graph(&ps, &qs, &params);
+        assert_eq!(g.edges(), brute_graph(&ps, &qs, &params));
+        // Every line match still has compatible edges to its line neighbours.
+        for i in 1..59 {
+            let nc = g.slots(i).filter(|&e| g.compatible[e]).count();
+            assert!(nc >= 2, "match {i} has {nc} compatible edges");
+        }
+        assert!(g.max_degree <= 60);
+    }
+
+    #[test]
+    fn caps_bound_degree() {
+        let mut rng = Rng(9);
+        let (ps, qs) = random_matches(&mut rng, 2000, false, true);
+        let params = GraphParams { k: 5, l: 100, max_compatible: 3, max_incompatible: 4, mutual: false, far: FarMethod::Sampled { q: 16, exact_below: 0, seed: 1 } };
+        let g = build_graph(&ps, &qs, &params);
+        assert!(g.max_degree <= 7);
+        assert!(g.num_compatible > 0 && g.num_incompatible > 0);
+    }
+}

@@ -1,1 +1,507 @@
-//! To be written (see rmbp.rs).
+//! 3-D neighbour ranks among the matched points of one cloud (paper section 4.1).
+//!
+//! # Ranks, sites and duplicates
+//! The RMBP graph compares matches by `rank(x, y)`, the position of `y` in `x`'s distance-sorted
+//! list of neighbours (paper eqs. 1-4). Putative matches may share a point (one keypoint matched
+//! twice), so ranks are taken over **sites**, the distinct positions of a cloud (bit-exact
+//! equality; `-0.0` equals `0.0`), not over matches:
+//!
+//! * `rank(a, b)` for two different sites is the 0-based position of `b` in `a`'s list of the
+//!   *other* sites sorted by (squared distance, site index). Exact distance ties are therefore broken
+//!   by site index, and sites are numbered in order of first appearance, so ties go to the match
+//!   that comes first in the input.
+//! * Matches at the same site are *coincident*: closer to each other than to anything else (rank
+//!   "below 0"), never far. A point repeated 50 times is one site, so its copies cannot crowd the
+//!   other points out of anyone's k-nearest list, and they do not inflate ranks either.
+//!
+//! # The "far" test (`min rank > l`, paper eqs. 3-4)
+//! `rank(a, b) > l` holds exactly when `b` is not among the `l + 1` nearest other sites of `a`, i.e.
+//! when `b` comes after `a`'s rank-`l` neighbour `z` in (distance, index) order. [`FarThresholds`]
+//! stores, per site, that neighbour's squared distance `r_l(a)^2` (and `z` for the tie rule), so the
+//! test is O(1) per pair. Computing it exactly needs an (l+1)-NN query per site, l = 100..500 — far
+//! too slow for large N — so [`far_thresholds`] offers two methods:
+//!
+//! * **exact** ([`FarMethod::Exact`], or automatically when the cloud is small): (l+1)-NN per site
+//!   with exact tie handling;
+//! * **subsample estimate** ([`FarMethod::Sampled`]): a seeded uniform subsample of
+//!   `m = round(f * S)` sites, `f = q / (l + 1)`, is put in a kd-tree, and `r_l(a)` is estimated as
+//!   the distance from `a` to its `q`-th nearest *other* sampled site. If the sample were Bernoulli
+//!   with rate `f`, the number of other sites inside the estimated radius, i.e. the true rank the
+//!   estimate stands for, would be negative-binomial with mean `q / f = l + 1` and relative
+//!   standard deviation `sqrt((1 - f) / q)` (about `1/sqrt(q)`, 25% for q = 16); sampling without
+//!   replacement only makes it tighter. The test then reads "far ⇔ distance > estimated r_l"
+//!   (strict). The tests check the mean and spread statistically.
+
+use crate::Point3;
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use rayon::prelude::*;
+use std::num::NonZeroUsize;
+
+/// The distinct positions of one cloud and which match sits where.
+#[derive(Debug, Clone)]
+pub struct Sites {
+    /// Distinct positions, numbered in order of first appearance in the input.
+    pub positions: Vec<Point3>,
+    /// `site_of[i]`: the site of match `i`.
+    pub site_of: Vec<u32>,
+    /// CSR offsets into `members` (length `positions.len() + 1`).
+    pub member_offsets: Vec<u32>,
+    /// The matches at each site, ascending, concatenated.
+    pub members: Vec<u32>,
+}
+
+impl Sites {
+    /// Groups `points` by exact position. O(N log N).
+    pub fn new(points: &[Point3]) -> Sites {
+        let n = points.len();
+        // Key: the bit patterns with -0.0 folded into 0.0 (x + 0.0 does that), so equal positions
+        // (as `==` sees them) get equal keys. NaN is rejected before this is called.
+        let key = |p: &Point3| [(p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits(), (p[2] + 0.0).to_bits()];
+        let mut order: Vec<u32> = (0..n as u32).collect();
+        // Stable sort: equal keys stay in index order, so each group's first member is its
+        // smallest index.
+        order.par_sort_by_key(|&i| key(&points[i as usize]));
+        // Group starts; each group is one site, first named by its smallest member.
+        let mut groups: Vec<(u32, u32)> = Vec::new(); // (start in `order`, first member)
+        for (pos, &i) in order.iter().enumerate() {
+            if pos == 0 || key(&points[order[pos - 1] as usize]) != key(&points[i as usize]) {
+                groups.push((pos as u32, i));
+            }
+        }
+        let mut by_first: Vec<usize> = (0..groups.len()).collect();
+        by_first.sort_unstable_by_key(|&g| groups[g].1);
+        let mut site_of = vec![0u32; n];
+        let mut positions = Vec::with_capacity(groups.len());
+        let mut member_offsets = Vec::with_capacity(groups.len() + 1);
+        let mut members = Vec::with_capacity(n);
+        member_offsets.push(0u32);
+        for (site, &g) in by_first.iter().enumerate() {
+            let start = groups[g].0 as usize;
+            let end = if g + 1 < groups.len() { groups[g + 1].0 as usize } else { n };
+            positions.push(points[groups[g].1 as usize]);
+            for &i in &order[start..end] {
+                site_of[i as usize] = site as u32;
+                members.push(i);
+            }
+            member_offsets.push(members.len() as u32);
+        }
+        Sites { positions, site_of, member_offsets, members }
+    }
+
+    /// Number of distinct positions.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Whether there are no sites.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// The matches at site `s`, ascending.
+    pub fn members_of(&self, s: u32) -> &[u32] {
+        &self.members[self.member_offsets[s as usize] as usize..self.member_offsets[s as usize + 1] as usize]
+    }
+}
+
+/// Squared Euclidean distance, summed in x, y, z order (the kd-tree sums in the same order).
+#[inline]
+pub fn dist2(a: &Point3, b: &Point3) -> f64 {
+    let dx = a[0] - b[0];
+    let dy = a[1] - b[1];
+    let dz = a[2] - b[2];
+    dx * dx + dy * dy + dz * dz
+}
+
+/// A kd-tree over a set of distinct positions, answering "the m nearest *other* positions, in
+/// (squared distance, index) order" exactly, ties included.
+pub struct SiteTree<'a> {
+    positions: &'a [Point3],
+    tree: ImmutableKdTree<f64, 3>,
+}
+
+impl<'a> SiteTree<'a> {
+    /// Builds the tree. `positions` must be distinct and finite (as [`Sites`] makes them).
+    pub fn new(positions: &'a [Point3]) -> SiteTree<'a> {
+        let tree = ImmutableKdTree::new_from_slice(positions).expect("kd-tree construction over finite points");
+        SiteTree { positions, tree }
+    }
+
+    /// Number of positions in the tree.
+    pub fn len(&self) -> usize {
+        self.positions.len()
+    }
+
+    /// Whether the tree is empty.
+    pub fn is_empty(&self) -> bool {
+        self.positions.is_empty()
+    }
+
+    /// The `m` nearest positions to `query` other than index `exclude` (pass `u32::MAX` to exclude
+    /// nothing), as (squared distance, index), sorted by that pair. Fewer when the tree is smaller.
+    ///
+    /// Exact under ties: the kd-tree is asked for `m + 2` items (the excluded one may be among
+    /// them); when the item just past the cut is at the same distance as the last one kept, the
+    /// whole tie group is fetched with an inclusive radius query and sorted by index.
+    pub fn nearest_other(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<(f64, u32)>) {
+        out.clear();
+        let n = self.positions.len();
+        if m == 0 || n == 0 {
+            return;
+        }
+        let ask = (m + 2).min(n);
+        let res = self
+            .tree
+            .query(query)
+            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(ask).unwrap())
+            .execute();
+        out.extend(res.iter().filter(|r| r.item != exclude).map(|r| (r.distance, r.item)));
+        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        if out.len() > m {
+            // All items not returned are at distance >= the last returned. The cut at m is exact
+            // unless item m (the first dropped) ties with item m-1 and the tie group may continue
+            // beyond what was returned (i.e. the last returned item is also in the tie group).
+            let cut = out[m - 1].0;
+            let last = out[out.len() - 1].0;
+            if out[m].0 == cut && last == cut && ask < n {
+                self.fill_ties(query, exclude, m, out);
+            }
+            out.truncate(m);
+        }
+        // Otherwise out.len() <= m, which needs ask - 1 <= m, i.e. ask == n: everything returned.
+    }
+
+    /// Slow path of [`nearest_other`](Self::nearest_other): everything within the cut distance.
+    fn fill_ties(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<(f64, u32)>) {
+        let cut = out[m.min(out.len()) - 1].0;
+        let res = self.tree.query(query).within::<SquaredEuclidean<f64>>(cut).execute();
+        out.clear();
+        out.extend(res.iter().filter(|r| r.item != exclude).map(|r| (r.distance, r.item)));
+        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    }
+}
+
+/// The k nearest other sites of every site, fixed stride.
+#[derive(Debug, Clone)]
+pub struct KnnLists {
+    /// Entries per site: `min(k, S - 1)`.
+    pub stride: usize,
+    /// `neighbors[s * stride .. (s + 1) * stride]`: site `s`'s nearest other sites, by rank.
+    pub neighbors: Vec<u32>,
+    /// Reverse lists (CSR offsets): the sites that have `s` in their list.
+    pub reverse_offsets: Vec<u32>,
+    /// Reverse lists (CSR data), ascending within each site.
+    pub reverse: Vec<u32>,
+}
+
+impl KnnLists {
+    /// Site `s`'s k nearest other sites, nearest first (ties by index).
+    #[inline]
+    pub fn of(&self, s: u32) -> &[u32] {
+        &self.neighbors[s as usize * self.stride..(s as usize + 1) * self.stride]
+    }
+
+    /// The sites that have `s` among their k nearest.
+    #[inline]
+    pub fn reverse_of(&self, s: u32) -> &[u32] {
+        &self.reverse[self.reverse_offsets[s as usize] as usize..self.reverse_offsets[s as usize + 1] as usize]
+    }
+
+    /// Whether `rank(a, b) < k`.
+    #[inline]
+    pub fn contains(&self, a: u32, b: u32) -> bool {
+        self.of(a).contains(&b)
+    }
+}
+
+/// The k nearest other sites of every site (ranks 0..k), exact with ties broken by index.
+pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
+    let s = tree.len();
+    let stride = k.min(s.saturating_sub(1));
+    let mut neighbors = vec![0u32; s * stride];
+    if stride > 0 {
+        neighbors.par_chunks_mut(stride).enumerate().for_each_init(Vec::new, |buf, (a, row)| {
+            tree.nearest_other(&tree.positions[a], a as u32, stride, buf);
+            for (slot, &(_, b)) in row.iter_mut().zip(buf.iter()) {
+                *slot = b;
+            }
+        });
+    }
+    // Reverse lists by counting sort (ascending source order within each target).
+    let mut reverse_offsets = vec![0u32; s + 1];
+    for &b in &neighbors {
+        reverse_offsets[b as usize + 1] += 1;
+    }
+    for i in 0..s {
+        reverse_offsets[i + 1] += reverse_offsets[i];
+    }
+    let mut fill = reverse_offsets.clone();
+    let mut reverse = vec![0u32; neighbors.len()];
+    for a in 0..s {
+        for &b in &neighbors[a * stride..(a + 1) * stride] {
+            reverse[fill[b as usize] as usize] = a as u32;
+            fill[b as usize] += 1;
+        }
+    }
+    KnnLists { stride, neighbors, reverse_offsets, reverse }
+}
+
+/// How [`far_thresholds`] computes `r_l`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FarMethod {
+    /// Exact (l+1)-NN per site.
+    Exact,
+    /// Estimate from a seeded subsample: `q` is the sample rank used (the subsample fraction is
+    /// `q / (l + 1)`); exact whenever `q >= l + 1` or the cloud has at most `exact_below` sites.
+    Sampled {
+        /// The sample rank `q` (relative spread of the estimated rank is about `1/sqrt(q)`).
+        q: usize,
+        /// Clouds with at most this many sites are done exactly.
+        exact_below: usize,
+        /// Seed of the subsample.
+        seed: u64,
+    },
+}
+
+/// Per-site thresholds for `rank(a, b) > l`.
+#[derive(Debug, Clone)]
+pub struct FarThresholds {
+    /// Squared distance of the rank-`l` neighbour (`+inf` when no site has rank > l).
+    pub r2: Vec<f64>,
+    /// Index of the rank-`l` neighbour (exact mode) for the tie rule; `u32::MAX` when estimated.
+    pub tie: Vec<u32>,
+    /// Whether the thresholds are exact.
+    pub exact: bool,
+}
+
+impl FarThresholds {
+    /// Whether `rank(a, b) > l`, given `d2 = dist2(a, b)` and `a != b`.
+    #[inline]
+    pub fn is_far(&self, a: u32, b: u32, d2: f64) -> bool {
+        let r2 = self.r2[a as usize];
+        d2 > r2 || (d2 == r2 && b > self.tie[a as usize])
+    }
+}
+
+/// splitmix64: a tiny, good, seeded generator (for the subsample only).
+fn splitmix64(state: &mut u64) -> u64 {
+    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    let mut z = *state;
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// `r_l` for every site of `tree` (see the module doc for what exactly is computed).
+pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarThresholds {
+    let s = tree.len();
+    if l + 2 > s {
+        // rank(a, b) <= S - 2 always, so nothing is ever farther than rank l.
+        return FarThresholds { r2: vec![f64::INFINITY; s], tie: vec![u32::MAX; s], exact: true };
+    }
+    let (q, exact_below, seed) = match method {
+        FarMethod::Exact => (usize::MAX, usize::MAX, 0),
+        FarMethod::Sampled { q, exact_below, seed } => (q.max(1), exact_below, seed),
+    };
+    if q >= l + 1 || s <= exact_below {
+        let mut r2 = vec![0.0; s];
+        let mut tie = vec![0u32; s];
+        r2.par_iter_mut().zip(tie.par_iter_mut()).enumerate().for_each_init(Vec::new, |buf, (a, (r, t))| {
+            tree.nearest_other(&tree.positions[a], a as u32, l + 1, buf);
+            let (d2, b) = buf[l];
+            *r = d2;
+            *t = b;
+        });
+        return FarThresholds { r2, tie, exact: true };
+    }
+    // Seeded sample without replacement: partial Fisher-Yates over site indices.
+    let f = q as f64 / (l + 1) as f64;
+    let m = ((f * s as f64).round() as usize).clamp(q + 1, s);
+    let mut idx: Vec<u32> = (0..s as u32).collect();
+    let mut state = seed ^ (s as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
+    for i in 0..m {
+        let j = i + (splitmix64(&mut state) % (s - i) as u64) as usize;
+        idx.swap(i, j);
+    }
+    idx.truncate(m);
+    // in_sample[a] = position of site a in the sample, or u32::MAX.
+    let mut in_sample = vec![u32::MAX; s];
+    for (pos, &a) in idx.iter().enumerate() {
+        in_sample[a as usize] = pos as u32;
+    }
+    let sample_pos: Vec<Point3> = idx.iter().map(|&a| tree.positions[a as usize]).collect();
+    let sample_tree = SiteTree::new(&sample_pos);
+    let mut r2 = vec![0.0; s];
+    r2.par_iter_mut().enumerate().for_each_init(Vec::new, |buf, (a, r)| {
+        // Only the distance matters here, so the cheap path without tie fix-up is enough: the
+        // q-th smallest distance is the same whichever tied item the tree returns.
+        buf.clear();
+        let res = sample_tree
+            .tree
+            .query(&tree.positions[a])
+            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(q + 1).unwrap())
+            .execute();
+        let me = in_sample[a];
+        buf.extend(res.iter().filter(|x| x.item != me).map(|x| (x.distance, x.item)));
+        buf.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
+        *r = buf[q - 1].0;
+    });
+    FarThresholds { r2, tie: vec![u32::MAX; s], exact: false }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tiny seeded generator for the tests.
+    pub(crate) struct Rng(u64);
+    impl Rng {
+        pub(crate) fn new(seed: u64) -> Rng {
+            Rng(seed)
+        }
+        pub(crate) fn next_u64(&mut self) -> u64 {
+            splitmix64(&mut self.0)
+        }
+        pub(crate) fn uniform(&mut self) -> f64 {
+            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        }
+        pub(crate) fn below(&mut self, n: usize) -> usize {
+            (self.next_u64() % n as u64) as usize
+        }
+    }
+
+    /// Brute force: all other sites sorted by (d2, index).
+    fn brute_sorted(pos: &[Point3], a: usize) -> Vec<(f64, u32)> {
+        let mut v: Vec<(f64, u32)> =
+            (0..pos.len()).filter(|&b| b != a).map(|b| (dist2(&pos[a], &pos[b]), b as u32)).collect();
+        v.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+        v
+    }
+
+    /// Points on a small integer grid (many exact ties) with repeats.
+    fn grid_points(rng: &mut Rng, n: usize, side: usize) -> Vec<Point3> {
+        (0..n)
+            .map(|_| [rng.below(side) as f64, rng.below(side) as f64, rng.below(side) as f64 * 0.5])
+            .collect()
+    }
+
+    #[test]
+    fn sites_group_duplicates_in_first_appearance_order() {
+        let pts = vec![[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-0.0, 0.0, 0.0], [2.0, 0.0, 0.0]];
+        let s = Sites::new(&pts);
+        assert_eq!(s.len(), 3);
+        assert_eq!(s.site_of, vec![0, 1, 0, 1, 2]);
+        assert_eq!(s.members_of(0), &[0, 2]);
+        assert_eq!(s.members_of(1), &[1, 3]);
+        assert_eq!(s.members_of(2), &[4]);
+        assert_eq!(s.positions[1], [0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn knn_matches_brute_force_with_ties_and_duplicates() {
+        let mut rng = Rng::new(7);
+        for trial in 0..30 {
+            let n = 2 + rng.below(300);
+            let side = 2 + trial % 7;
+            let pts = grid_points(&mut rng, n, side);
+            let sites = Sites::new(&pts);
+            let tree = SiteTree::new(&sites.positions);
+            for k in [1usize, 2, 5, 9] {
+                let lists = knn_lists(&tree, k);
+                assert_eq!(lists.stride, k.min(sites.len() - 1));
+                for a in 0..sites.len() {
+                    let want: Vec<u32> = brute_sorted(&sites.positions, a).iter().take(lists.stride).map(|x| x.1).collect();
+                    assert_eq!(lists.of(a as u32), &want[..], "trial {trial} k {k} site {a}");
+                    for &b in lists.of(a as u32) {
+                        assert!(lists.reverse_of(b).contains(&(a as u32)));
+                    }
+                }
+                assert_eq!(lists.reverse.len(), lists.neighbors.len());
+            }
+        }
+    }
+
+    #[test]
+    fn knn_on_continuous_points() {
+        let mut rng = Rng::new(11);
+        let pts: Vec<Point3> = (0..2000).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        let sites = Sites::new(&pts);
+        let tree = SiteTree::new(&sites.positions);
+        let lists = knn_lists(&tree, 6);
+        for a in (0..sites.len()).step_by(37) {
+            let want: Vec<u32> = brute_sorted(&sites.positions, a).iter().take(6).map(|x| x.1).collect();
+            assert_eq!(lists.of(a as u32), &want[..]);
+        }
+    }
+
+    #[test]
+    fn exact_far_thresholds_match_brute_force_ranks() {
+        let mut rng = Rng::new(3);
+        for trial in 0..12 {
+            let n = 3 + rng.below(200);
+            let pts = grid_points(&mut rng, n, 3 + trial % 5);
+            let sites = Sites::new(&pts);
+            let tree = SiteTree::new(&sites.positions);
+            let s = sites.len();
+            for l in [0usize, 1, 4, 20, 150] {
+                let far = far_thresholds(&tree, l, FarMethod::Exact);
+                for a in 0..s {
+                    let sorted = brute_sorted(&sites.positions, a);
+                    for (rank, &(d2, b)) in sorted.iter().enumerate() {
+                        assert_eq!(far.is_far(a as u32, b, d2), rank > l, "trial {trial} l {l} a {a} b {b}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_far_thresholds_are_exact_where_claimed_and_unbiased_otherwise() {
+        let mut rng = Rng::new(5);
+        let pts: Vec<Point3> = (0..6000).map(|_| [rng.uniform(), rng.uniform(), 0.3 * rng.uniform()]).collect();
+        let sites = Sites::new(&pts);
+        let tree = SiteTree::new(&sites.positions);
+        let l = 199;
+        // Claimed exact: small cloud or q >= l + 1.
+        let exact = far_thresholds(&tree, l, FarMethod::Exact);
+        let claimed = far_thresholds(&tree, l, FarMethod::Sampled { q: 16, exact_below: 10_000, seed: 1 });
+        assert!(claimed.exact);
+        assert_eq!(claimed.r2, exact.r2);
+        let claimed = far_thresholds(&tree, l, FarMethod::Sampled { q: 200, exact_below: 0, seed: 1 });
+        assert!(claimed.exact);
+        assert_eq!(claimed.r2, exact.r2);
+        // Estimated: the true rank the estimated radius stands for (count of other sites within
+        // it) should be l + 1 on average with relative spread about 1/sqrt(q).
+        for q in [16usize, 32] {
+            let est = far_thresholds(&tree, l, FarMethod::Sampled { q, exact_below: 0, seed: 9 });
+            assert!(!est.exact);
+            let mut ratios = Vec::new();
+            for a in (0..sites.len()).step_by(7) {
+                let r2 = est.r2[a];
+                let count = (0..sites.len()).filter(|&b| b != a && dist2(&sites.positions[a], &sites.positions[b]) <= r2).count();
+                ratios.push(count as f64 / (l + 1) as f64);
+            }
+            let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+            let var = ratios.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / ratios.len() as f64;
+            let sd = var.sqrt();
+            assert!((mean - 1.0).abs() < 0.06, "q {q}: mean rank ratio {mean}");
+            assert!(sd < 1.3 / (q as f64).sqrt(), "q {q}: spread {sd}");
+            // Nearly all estimates within 4 standard deviations.
+            let bad = ratios.iter().filter(|&&r| (r - 1.0).abs() > 4.0 / (q as f64).sqrt()).count();
+            assert!(bad * 200 <= ratios.len(), "q {q}: {bad} outliers");
+        }
+    }
+
+    #[test]
+    fn tiny_clouds() {
+        for n in [1usize, 2, 3] {
+            let pts: Vec<Point3> = (0..n).map(|i| [i as f64, 0.0, 0.0]).collect();
+            let sites = Sites::new(&pts);
+            let tree = SiteTree::new(&sites.positions);
+            let lists = knn_lists(&tree, 5);
+            assert_eq!(lists.stride, n - 1);
+            let far = far_thresholds(&tree, 0, FarMethod::Exact);
+            assert_eq!(far.r2.len(), n);
+        }
+    }
+}

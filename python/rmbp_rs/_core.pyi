@@ -1,0 +1,51 @@
+# Hand-written stub of the Rust extension (rust/src/python.rs); kept honest by mypy.stubtest in
+# the test command. The public API is the facade in _engine.py, not these functions.
+import numpy as np
+from numpy.typing import NDArray
+
+__version__: str
+
+class InvalidInputError(ValueError):
+    """An argument has the wrong shape, dtype or value; `argument` names it."""
+
+    argument: str
+
+class EngineFailure(RuntimeError):
+    """The engine hit an internal error (a bug: please report it with the input that caused it)."""
+
+def putative_matches(
+    desc_source: NDArray[np.float32],
+    desc_target: NDArray[np.float32],
+    *,
+    mutual: bool,
+    ratio: float | None,
+) -> tuple[NDArray[np.int64], NDArray[np.float32]]: ...
+def rmbp(
+    points_source: NDArray[np.float64],
+    points_target: NDArray[np.float64],
+    prior: NDArray[np.float64] | None,
+    *,
+    k: int | None,
+    l: int | None,
+    max_compatible: int,
+    max_incompatible: int,
+    lambda_: float | None,
+    max_iterations: int,
+    tolerance: float,
+    belief_threshold: float,
+    mutual_neighbors: bool,
+    cascade: bool,
+    cascade_min_matches: int,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
+def ransac(
+    points_source: NDArray[np.float64],
+    points_target: NDArray[np.float64],
+    *,
+    max_correspondence_distance: float,
+    sampling_weights: NDArray[np.float64] | None,
+    max_iterations: int,
+    confidence: float,
+    seed: int,
+    refit: bool,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, float, float]: ...
+def num_threads() -> int: ...

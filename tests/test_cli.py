@@ -1,0 +1,98 @@
+"""The `rmbp` command: filter reads and writes the authors' match-file format; demo runs."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import rmbp_rs
+from rmbp_rs.cli import main
+from rmbp_rs.io import read_match_file, write_match_file
+from test_rmbp import room_matches
+
+
+@pytest.fixture
+def match_file(tmp_path):
+    matches = room_matches(1 / 8, seed=5)
+    path = tmp_path / "matches.txt"
+    prior = np.full(len(matches.is_inlier), 0.5)
+    write_match_file(path, matches.points_source, matches.points_target, prior)
+    return path, matches
+
+
+def test_filter_writes_kept_matches_with_beliefs(match_file, tmp_path, capsys):
+    path, matches = match_file
+    before = path.read_bytes()
+    out = tmp_path / "kept.txt"
+    assert main(["filter", str(path), "-o", str(out), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    kept = read_match_file(out)
+    assert summary["num_kept"] == len(kept.values) > 0
+    assert summary["num_matches"] == len(matches.is_inlier)
+    assert {"iterations", "converged", "seconds", "num_compatible", "num_incompatible"} <= summary.keys()
+    # Same as the library call, beliefs in the last column.
+    result = rmbp_rs.rmbp(matches.points_source, matches.points_target, np.full(len(matches.is_inlier), 0.5))
+    np.testing.assert_array_equal(kept.points_source, matches.points_source[result.inliers])
+    np.testing.assert_array_equal(kept.values, result.belief[result.inliers])
+    assert path.read_bytes() == before  # the input is untouched
+
+
+def test_filter_belief_threshold(match_file, tmp_path):
+    path, _ = match_file
+    loose, strict = tmp_path / "loose.txt", tmp_path / "strict.txt"
+    assert main(["filter", str(path), "-o", str(loose), "--belief-threshold", "0.1"]) == 0
+    assert main(["filter", str(path), "-o", str(strict), "--belief-threshold", "0.9"]) == 0
+    assert len(read_match_file(loose).values) >= len(read_match_file(strict).values)
+    assert (read_match_file(strict).values >= 0.9).all()
+
+
+def test_filter_default_output_and_refuses_to_overwrite_input(match_file, capsys):
+    path, _ = match_file
+    assert main(["filter", str(path)]) == 0
+    assert Path(f"{path}.rmbp.txt").exists()
+    before = path.read_bytes()
+    assert main(["filter", str(path), "-o", str(path)]) == 2
+    assert "input" in capsys.readouterr().err
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    "content,match",
+    [
+        ("", "empty"),
+        ("3\n0 0 0 1 1 1 0.5\n", "N = 3 but 1"),
+        ("2\n0 0 0 1 1 1 0.5\n0 0 0 1 1 1\n", "line 3.*6 fields"),
+        ("1\n0 0 0 1 1 x 0.5\n", "not numeric"),
+        ("abc\n", "first line"),
+        ("2\n0 0 0 1 1 1 0.5\n0 0 nan 1 1 1 0.5\n", "non-finite"),
+        ("2\n0 0 0 1 1 1 1.5\n1 0 0 1 1 1 0.5\n", "prior.*1.5"),
+    ],
+)
+def test_filter_bad_files(tmp_path, capsys, content, match):
+    path = tmp_path / "bad.txt"
+    path.write_text(content)
+    assert main(["filter", str(path), "-o", str(tmp_path / "out.txt")]) == 2
+    err = capsys.readouterr().err
+    assert "error" in err
+    import re
+
+    assert re.search(match, err), err
+    assert not (tmp_path / "out.txt").exists()
+
+
+def test_filter_missing_file(tmp_path, capsys):
+    assert main(["filter", str(tmp_path / "nope.txt")]) == 2
+    assert "no such file" in capsys.readouterr().err
+
+
+def test_console_script_demo_runs():
+    completed = subprocess.run([sys.executable, "-m", "rmbp_rs", "demo", "--json"], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    report = json.loads(completed.stdout)
+    assert report["num_kept_true"] > 0.8 * report["num_true"]
+    assert report["rotation_error_deg"] < 2.0 and report["translation_error"] < 0.05

@@ -1,0 +1,121 @@
+"""RANSAC through the Python API: forward, inverse and shifted cases with explicit tolerances."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import rmbp_rs
+from rmbp_rs.demo import rotation_about
+from rmbp_rs.stress import pose_errors, transform_points
+
+ROTATION_TOLERANCE_DEG = 0.5
+TRANSLATION_TOLERANCE = 0.01
+
+
+def correspondences(rng, T, *, count=500, inlier_ratio=0.25, noise=0.005):
+    source = rng.uniform(-2, 2, size=(count, 3))
+    target = transform_points(T, source) + rng.normal(0, noise, size=(count, 3))
+    is_inlier = rng.random(count) < inlier_ratio
+    low, high = target.min(0), target.max(0)
+    target[~is_inlier] = rng.uniform(low, high, size=(int((~is_inlier).sum()), 3))
+    return source, target, is_inlier
+
+
+def make_transform(axis, degrees, translation):
+    T = np.eye(4)
+    T[:3, :3] = rotation_about(np.asarray(axis, float), degrees)
+    T[:3, 3] = translation
+    return T
+
+
+CASES = [
+    make_transform([0, 0, 1], 30.0, [0.5, -0.2, 0.1]),
+    make_transform([1, 1, 0], 90.0, [-1.0, 2.0, 0.5]),
+    make_transform([0.2, -1, 0.4], 170.0, [3.0, 0.0, -2.0]),
+]
+
+
+@pytest.mark.parametrize("T", CASES)
+def test_forward_and_inverse(rng, T):
+    source, target, is_inlier = correspondences(rng, T)
+    forward = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03)
+    rotation, translation = pose_errors(forward.T_target_source, T)
+    assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+    assert forward.converged
+    assert forward.inliers[is_inlier].mean() > 0.95
+    assert forward.fitness == pytest.approx(forward.inliers.mean())
+    assert 0 < forward.inlier_rmse < 0.03
+    inverse = rmbp_rs.ransac(target, source, max_correspondence_distance=0.03)
+    rotation, translation = pose_errors(inverse.T_target_source, np.linalg.inv(T))
+    assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+
+
+@pytest.mark.parametrize("offset", [1000.0, -25000.0])
+def test_shifted_far_from_origin(rng, offset):
+    T = CASES[0]
+    source, target, _ = correspondences(rng, T)
+    # Both clouds shifted by the same large offset S: the transform becomes S T S^-1.
+    shift = np.eye(4)
+    shift[:3, 3] = offset
+    T_shifted = shift @ T @ np.linalg.inv(shift)
+    result = rmbp_rs.ransac(source + offset, target + offset, max_correspondence_distance=0.03)
+    rotation, translation = pose_errors(result.T_target_source, T_shifted)
+    assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+
+
+def test_seeded_and_deterministic(rng):
+    source, target, _ = correspondences(rng, CASES[1], inlier_ratio=0.1)
+    config = rmbp_rs.RansacConfig(max_iterations=5000, seed=7)
+    a = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03, config=config)
+    b = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03, config=config)
+    np.testing.assert_array_equal(a.T_target_source, b.T_target_source)
+    np.testing.assert_array_equal(a.inliers, b.inliers)
+    assert a.iterations == b.iterations
+
+
+def test_sampling_weights_focus_on_inliers(rng):
+    source, target, is_inlier = correspondences(rng, CASES[2], inlier_ratio=0.02, count=2000)
+    weights = is_inlier.astype(float) + 1e-9
+    config = rmbp_rs.RansacConfig(max_iterations=200, confidence=0.999)
+    result = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03, sampling_weights=weights, config=config)
+    rotation, translation = pose_errors(result.T_target_source, CASES[2])
+    assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+
+
+def test_no_consensus_is_reported_not_hidden(rng):
+    # Three collinear correspondences: no rigid transform is determined.
+    source = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    result = rmbp_rs.ransac(source, source + 0.5, max_correspondence_distance=0.01)
+    assert not result.converged
+    assert result.fitness == 0.0 and not result.inliers.any()
+
+
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        ({"points_source": np.zeros((2, 3))}, "points_source.*at least 3"),
+        ({"points_target": np.zeros((9, 3))}, "points_target"),
+        ({"points_source": np.zeros((10, 2))}, r"points_source.*\(N, 3\)"),
+        ({"points_source": np.full((10, 3), np.nan)}, "points_source.*nan"),
+        ({"points_source": np.zeros((10, 3), np.int64)}, "points_source.*int64"),
+        ({"max_correspondence_distance": 0.0}, "max_correspondence_distance"),
+        ({"max_correspondence_distance": -1.0}, "max_correspondence_distance"),
+        ({"max_correspondence_distance": float("nan")}, "max_correspondence_distance"),
+        ({"sampling_weights": np.zeros(10)}, "sampling_weights"),
+        ({"sampling_weights": -np.ones(10)}, "sampling_weights"),
+        ({"sampling_weights": np.ones(4)}, "sampling_weights"),
+    ],
+)
+def test_bad_input_names_the_argument(kwargs, match):
+    arguments = {"points_source": np.random.default_rng(0).random((10, 3)), "points_target": np.random.default_rng(1).random((10, 3)), "max_correspondence_distance": 0.1}
+    arguments.update(kwargs)
+    source, target = arguments.pop("points_source"), arguments.pop("points_target")
+    with pytest.raises(rmbp_rs.InvalidInputError, match=match):
+        rmbp_rs.ransac(source, target, **arguments)
+
+
+@pytest.mark.parametrize("field,value", [("max_iterations", 0), ("confidence", 0.0), ("confidence", 1.5), ("seed", -1), ("refit", "yes")])
+def test_bad_config_names_the_field(field, value):
+    with pytest.raises(rmbp_rs.InvalidInputError, match=f"RansacConfig.{field}"):
+        rmbp_rs.RansacConfig(**{field: value})
