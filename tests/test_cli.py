@@ -90,8 +90,8 @@ def test_filter_missing_file(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
 
 
-def test_console_script_demo_runs():
-    completed = subprocess.run([sys.executable, "-m", "rmbp_rs", "demo", "--json"], capture_output=True, text=True, timeout=120)
+def test_stress_demo_runs():
+    completed = subprocess.run([sys.executable, "-m", "rmbp_rs", "demo", "--stress", "--json"], capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     report = json.loads(completed.stdout)
     assert report["num_kept_true"] > 0.8 * report["num_true"]

@@ -55,13 +55,17 @@ def test_forward_and_inverse(rng, T):
 def test_shifted_far_from_origin(rng, offset):
     T = CASES[0]
     source, target, _ = correspondences(rng, T)
-    # Both clouds shifted by the same large offset S: the transform becomes S T S^-1.
+    # Both clouds shifted by the same large offset S: the transform becomes S T S^-1. Compare in
+    # the data's own frame (S^-1 T_est S): at 1 km a 0.01 degree rotation error alone moves the
+    # origin by 0.2 m, which says nothing about numerical robustness.
     shift = np.eye(4)
     shift[:3, 3] = offset
-    T_shifted = shift @ T @ np.linalg.inv(shift)
     result = rmbp_rs.ransac(source + offset, target + offset, max_correspondence_distance=0.03)
-    rotation, translation = pose_errors(result.T_target_source, T_shifted)
+    unshifted = np.linalg.inv(shift) @ result.T_target_source @ shift
+    rotation, translation = pose_errors(unshifted, T)
     assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+    plain = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03)
+    np.testing.assert_array_equal(result.inliers, plain.inliers)
 
 
 def test_seeded_and_deterministic(rng):

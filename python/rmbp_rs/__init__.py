@@ -1,7 +1,8 @@
 """rmbp_rs: point-cloud registration with RMBP (robust matching by belief propagation).
 
-The engine (putative matching, RMBP, RANSAC) runs in Rust with the GIL released; this package is
-its Python face. `import rmbp_rs` needs NumPy alone.
+The engine (putative matching, RMBP, RANSAC) runs in Rust with the GIL released; `register` runs
+the whole pipeline (downsample, keypoints, descriptors, matches, filter, solve, refine). `import
+rmbp_rs` needs NumPy alone: Open3D and torch are imported where they are used.
 """
 
 from rmbp_rs._core import EngineFailure, InvalidInputError, __version__
@@ -14,10 +15,40 @@ from rmbp_rs._engine import (
     rmbp,
 )
 from rmbp_rs.config import RansacConfig, RMBPConfig
+from rmbp_rs.fragments import Fragment, build_fragment, build_fragments, load_fragment, save_fragment
 from rmbp_rs.io import read_match_file, write_match_file
+from rmbp_rs.pipeline import (
+    DescriptorConfig,
+    DownsampleConfig,
+    FilterConfig,
+    KeypointConfig,
+    MatchConfig,
+    RefineConfig,
+    RegistrationConfig,
+    RegistrationResult,
+    SolveConfig,
+    register,
+)
+from rmbp_rs.sequence import RGBDSequence
 
 __all__ = [
+    "DescriptorConfig",
+    "DownsampleConfig",
     "EngineFailure",
+    "FilterConfig",
+    "Fragment",
+    "KeypointConfig",
+    "MatchConfig",
+    "RGBDSequence",
+    "RefineConfig",
+    "RegistrationConfig",
+    "RegistrationResult",
+    "SolveConfig",
+    "build_fragment",
+    "build_fragments",
+    "load_fragment",
+    "register",
+    "save_fragment",
     "InvalidInputError",
     "PutativeMatches",
     "RMBPConfig",

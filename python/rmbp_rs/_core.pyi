@@ -47,5 +47,6 @@ def ransac(
     confidence: float,
     seed: int,
     refit: bool,
+    edge_length_ratio: float | None,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, float, float]: ...
 def num_threads() -> int: ...

@@ -223,8 +223,9 @@ def ransac(
     weights = None
     if sampling_weights is not None:
         weights = as_float_vector("sampling_weights", sampling_weights, length=source.shape[0], low=0.0, high=np.inf)
-        if not (weights > 0).any():
-            raise InvalidInputError("sampling_weights: expected at least one positive weight, got all zeros")
+        positive = int(np.count_nonzero(weights > 0))
+        if positive < 3:
+            raise InvalidInputError(f"sampling_weights: expected at least 3 positive weights (a sample has 3), got {positive}")
     T_target_source, inliers, iterations, fitness, inlier_rmse = _core.ransac(
         source,
         target,
@@ -234,6 +235,7 @@ def ransac(
         confidence=config.confidence,
         seed=config.seed,
         refit=config.refit,
+        edge_length_ratio=config.edge_length_ratio,
     )
     return RansacResult(
         T_target_source=T_target_source,

@@ -1,7 +1,10 @@
 """The `rmbp` command.
 
-    rmbp demo [--inlier-ratio R] [--seed S] [--json]
+    rmbp demo [--png OUT.png] [--inverse] [--seed S] [--json]
+    rmbp demo --stress [--inlier-ratio R] [--seed S] [--json]
     rmbp filter MATCH_FILE [-o OUT] [--belief-threshold T] [--json]
+    rmbp register SOURCE TARGET [...]            (see `rmbp register --help`)
+    rmbp fragments SEQUENCE_DIR OUT_DIR [--frames-per-fragment 50]
 
 `filter` reads the authors' match-file format (first line N, then `x1 y1 z1 x2 y2 z2 prior`),
 runs RMBP and writes the kept matches in the same format with the belief as last column, as the
@@ -43,8 +46,12 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rmbp", description="Point-cloud matching with RMBP (Zhou et al. 2018).")
     commands = parser.add_subparsers(dest="command", required=True)
 
-    demo = commands.add_parser("demo", help="run the engine on a generated scene with known truth")
-    demo.add_argument("--inlier-ratio", type=_fraction, default=1 / 64, help="true matches / all matches (default 1/64)")
+    demo = commands.add_parser("demo", help="register two fragments of a generated RGB-D scene with known truth")
+    demo.add_argument("--png", default="rmbp-demo.png", help="picture of the result (default rmbp-demo.png; '' for none)")
+    demo.add_argument("--inverse", action="store_true", help="register the first fragment into the second instead")
+    demo.add_argument("--workdir", default=None, help="keep the rendered sequence and fragments here (default: a temporary folder)")
+    demo.add_argument("--stress", action="store_true", help="the engine alone: RMBP + RANSAC on stress matches")
+    demo.add_argument("--inlier-ratio", type=_fraction, default=1 / 64, help="with --stress: true matches / all matches (default 1/64)")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
 
@@ -53,10 +60,50 @@ def _parser() -> argparse.ArgumentParser:
     filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
     filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.5)")
     filt.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+
+    from rmbp_rs.pipeline import add_register_command
+
+    add_register_command(commands)
+
+    frag = commands.add_parser("fragments", help="fuse an RGB-D sequence into fragments (TSDF)")
+    frag.add_argument("sequence_dir", type=Path, help="folder in the 3DMatch / 7-Scenes layout")
+    frag.add_argument("out_dir", type=Path, help="where fragment_000.ply/.json, ... are written")
+    frag.add_argument("--frames-per-fragment", type=int, default=50, help="consecutive frames per fragment (default 50)")
+    frag.add_argument("--start", type=int, default=None, help="first frame id (default: the sequence's first)")
+    frag.add_argument("--stop", type=int, default=None, help="frame id to stop before (default: after the last)")
+    frag.add_argument("--voxel-size", type=float, default=0.01, help="TSDF voxel size in metres (default 0.01)")
+    frag.add_argument("--depth-max", type=float, default=3.0, help="ignore depth beyond this, metres (default 3)")
+    frag.add_argument("--color", action="store_true", help="fuse colour too (about 60%% slower)")
+    frag.add_argument("--no-cache", action="store_true", help="rebuild even when a cached fragment exists")
+    frag.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
+def _fragments(args: argparse.Namespace) -> int:
+    from rmbp_rs.fragments import build_fragments
+
+    if args.frames_per_fragment < 1:
+        raise InvalidInputError(f"--frames-per-fragment: expected an int >= 1, got {args.frames_per_fragment}")
+    paths = build_fragments(
+        args.sequence_dir,
+        args.out_dir,
+        frames_per_fragment=args.frames_per_fragment,
+        start=args.start,
+        stop=args.stop,
+        voxel_size=args.voxel_size,
+        depth_max=args.depth_max,
+        integrate_color=args.color,
+        cache=not args.no_cache,
+        progress=not args.quiet,
+    )
+    if not args.quiet:
+        print(f"wrote {len(paths)} fragments to {args.out_dir}")
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
+    if not args.stress:
+        return _registration_demo(args)
     from rmbp_rs.demo import run_demo
 
     if not 0 < args.inlier_ratio <= 1:
@@ -72,6 +119,26 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"               {report.rmbp_iterations} iterations, {report.rmbp_seconds * 1e3:.1f} ms")
     print(f"  RANSAC       rotation error {report.rotation_error_deg:.3f} deg, translation error {report.translation_error * 100:.2f} cm, {report.ransac_seconds * 1e3:.1f} ms")
     return 0
+
+
+def _registration_demo(args: argparse.Namespace) -> int:
+    from rmbp_rs.demo import run_registration_demo
+
+    start = time.perf_counter()
+    report = run_registration_demo(args.workdir, png=args.png or None, seed=args.seed, inverse=args.inverse)
+    total = time.perf_counter() - start
+    if args.json:
+        print(json.dumps({**asdict(report), "total_seconds": total}, indent=2))
+        return 0 if report.converged else 1
+    print("rmbp demo: a generated textured room, rendered to RGB-D (100 frames), fused into two fragments")
+    print(f"  fragments overlap {report.overlap:.0%}; registering the {'first into the second' if args.inverse else 'second into the first'}")
+    status = "registered" if report.converged else f"FAILED: {report.reason}"
+    print(f"  {status}: {report.num_putative} putative matches, {report.num_kept} kept by RMBP, {report.num_inliers} RANSAC inliers")
+    print(f"  error against the truth: rotation {report.rotation_error_deg:.3f} deg, translation {report.translation_error * 100:.2f} cm")
+    print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in report.seconds.items()) + f"; all {total:.1f}")
+    if report.png:
+        print(f"  picture: {report.png}")
+    return 0 if report.converged else 1
 
 
 def _filter(args: argparse.Namespace) -> int:
@@ -124,6 +191,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "demo":
             return _demo(args)
+        if args.command == "fragments":
+            return _fragments(args)
+        if args.command == "register":
+            return int(args.handler(args))
         return _filter(args)
     except InvalidInputError as exc:
         print(f"rmbp {args.command}: error: {exc}", file=sys.stderr)

@@ -114,12 +114,16 @@ class RansacConfig:
         seed: seed of the sampler; the same seed gives the same result for any thread count.
         refit: refit the best hypothesis by least squares on all its inliers, until the inlier
             set stops changing.
+        edge_length_ratio: Open3D's edge-length pre-check: a sample is discarded unless, for each
+            of its three edges, the shorter of the source and target lengths is at least this
+            fraction of the longer. `None` turns it off.
     """
 
     max_iterations: int = 100_000
     confidence: float = 0.999
     seed: int = 0
     refit: bool = True
+    edge_length_ratio: float | None = 0.9
 
     def __post_init__(self) -> None:
         owner = "RansacConfig"
@@ -129,3 +133,4 @@ class RansacConfig:
         if self.seed >= 2**64:
             raise InvalidInputError(f"RansacConfig.seed: expected an int below 2**64, got {self.seed!r}")
         _check_bool(owner, "refit", self.refit)
+        _check_float(owner, "edge_length_ratio", self.edge_length_ratio, low=0.0, high=1.0, low_open=True, optional=True)

@@ -1,14 +1,20 @@
-"""The embedded default: the engine on a scene the project generates itself, with known truth.
+"""The embedded defaults: the project's own scenes, with known truth.
 
-A room (floor, two walls) with a few boxes is sampled as two overlapping scans; the second scan
-is moved by a known rigid transform. True matches plus uniform outliers at a low inlier ratio go
-through RMBP, then RANSAC on the kept matches; the demo prints what RMBP kept and the pose error.
+- `run_registration_demo` (`rmbp demo`): a textured room rendered to RGB-D, fused into two
+  fragments, registered by the whole pipeline; prints the pose error against the camera poses.
+- `run_demo` (`rmbp demo --stress`): the engine alone. A sampled room is scanned twice, the second
+  scan moved by a known transform; true matches plus uniform outliers at a low inlier ratio go
+  through RMBP, then RANSAC; prints what RMBP kept and the pose error.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import tempfile
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,7 +23,7 @@ from rmbp_rs._engine import ransac, rmbp
 from rmbp_rs.config import RansacConfig, RMBPConfig
 from rmbp_rs.stress import match_quality, pose_errors, stress_matches, transform_points
 
-__all__ = ["DemoReport", "synthetic_room", "rotation_about", "run_demo"]
+__all__ = ["DemoReport", "RegistrationDemoReport", "synthetic_room", "rotation_about", "run_demo", "run_registration_demo"]
 
 
 def rotation_about(axis: NDArray[np.float64], degrees: float) -> NDArray[np.float64]:
@@ -126,4 +132,94 @@ def run_demo(inlier_ratio: float = 1 / 64, seed: int = 0) -> DemoReport:
         rmbp_seconds=rmbp_seconds,
         ransac_seconds=ransac_seconds,
         rmbp_iterations=filtered.iterations,
+    )
+
+
+@dataclass(frozen=True)
+class RegistrationDemoReport:
+    """What `rmbp demo` measured on the generated RGB-D scene."""
+
+    converged: bool
+    reason: str | None
+    rotation_error_deg: float
+    translation_error: float
+    num_putative: int
+    num_kept: int
+    num_inliers: int
+    fitness: float
+    inlier_rmse: float
+    overlap: float
+    seconds: dict[str, float]
+    png: str | None
+
+
+def run_registration_demo(
+    workdir: str | os.PathLike[str] | None = None,
+    *,
+    png: str | os.PathLike[str] | None = None,
+    seed: int = 0,
+    inverse: bool = False,
+    num_frames: int = 100,
+) -> RegistrationDemoReport:
+    """The full pipeline on the project's own scene: a textured room rendered to RGB-D along a
+    camera path (rmbp_rs.synthetic), fused into two fragments of `num_frames // 2` frames each,
+    registered (FPFH + RMBP + RANSAC), and compared with the truth from the camera poses.
+    `inverse` registers the first fragment into the second instead."""
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth, fragment_overlap
+    from rmbp_rs.pipeline import register
+    from rmbp_rs.synthetic import render_sequence
+
+    seconds: dict[str, float] = {}
+    with contextlib.ExitStack() as stack:
+        if workdir is None:
+            workdir = stack.enter_context(tempfile.TemporaryDirectory(prefix="rmbp-demo-"))
+        workdir = Path(workdir)
+        start = time.perf_counter()
+        sequence_dir = render_sequence(workdir / "sequence", num_frames=num_frames, seed=seed)
+        seconds["render"] = time.perf_counter() - start
+        start = time.perf_counter()
+        half = num_frames // 2
+        # The cache lives in the work folder: the demo never writes outside it (but the PNG).
+        first = build_fragment(sequence_dir, (0, half), cache_dir=workdir / "cache")
+        second = build_fragment(sequence_dir, (half, num_frames), cache_dir=workdir / "cache")
+        seconds["fragments"] = time.perf_counter() - start
+        source, target = (first, second) if inverse else (second, first)
+        T_target_source_truth = fragment_ground_truth(target, source)
+        overlap = fragment_overlap(target, source)
+        result = register(source, target)
+        seconds.update({f"register.{k}": v for k, v in result.timings.items()})
+        rotation_error, translation_error = pose_errors(result.T_target_source, T_target_source_truth)
+        if png is not None:
+            from rmbp_rs.render import render_registration_png
+
+            mask = np.zeros(len(result.putative_matches), dtype=bool)
+            kept_rows = np.flatnonzero(result.kept)
+            mask[kept_rows[result.inliers]] = True
+            render_registration_png(
+                png,
+                np.asarray(source.points),
+                np.asarray(target.points),
+                result.T_target_source,
+                keypoints_source=result.keypoints_source,
+                keypoints_target=result.keypoints_target,
+                correspondence_set_kept=result.correspondence_set[result.inliers],
+                correspondence_set_rejected=result.putative_matches[~mask],
+                title=(
+                    f"rmbp demo: rotation error {rotation_error:.2f} deg, translation error "
+                    f"{translation_error * 100:.1f} cm, {result.num_inliers} inliers"
+                ),
+            )
+    return RegistrationDemoReport(
+        converged=result.converged,
+        reason=result.reason,
+        rotation_error_deg=rotation_error,
+        translation_error=translation_error,
+        num_putative=result.num_putative,
+        num_kept=result.num_kept,
+        num_inliers=result.num_inliers,
+        fitness=result.fitness,
+        inlier_rmse=result.inlier_rmse,
+        overlap=overlap,
+        seconds=seconds,
+        png=None if png is None else str(png),
     )

@@ -237,7 +237,7 @@ mod tests {
             let unary: Vec<f64> = prior.iter().map(|&p| unary_log_odds(p)).collect();
             let lambda = 1.0 + 2.0 * rng.uniform();
             for sweeps in [1usize, 2, 7] {
-                let out = belief_propagation(&g, &unary, &BpOptions { lambda, max_iterations: sweeps, tolerance: 0.0 });
+                let out = belief_propagation(&g, &unary, &BpOptions { lambda, max_iterations: sweeps, tolerance: -1.0 });
                 let want = dense_bp(n, &edges, &prior, lambda, sweeps);
                 assert_eq!(out.iterations, sweeps);
                 for i in 0..n {

@@ -16,6 +16,11 @@
 //!   `far_C = min(rank(i,j), rank(j,i)) > l` (never for coincident points), tested with the
 //!   per-site `r_l` thresholds of [`crate::neighbors::far_thresholds`] (exact or estimated).
 //!   Since `l >= k`, no pair is both compatible and incompatible.
+//! * **Rigidity check** (optional, beyond the paper; [`GraphParams::rigid`]): a rank-compatible
+//!   pair is compatible only if its two point distances agree, `| |p_i - p_j| - |q_i - q_j| | <=
+//!   tau * max(|p_i - p_j|, |q_i - q_j|)`, as any two true matches of a rigid motion do (up to
+//!   localisation noise). It is scale-free (a relative tolerance). A pair failing it gets no
+//!   edge (it is close in both clouds, so it cannot be incompatible either).
 //!
 //! Consequences for repeated points: two matches sharing a source point are close in the source
 //! cloud; they are compatible when their targets are near each other (rank < k), incompatible when
@@ -53,6 +58,10 @@ pub struct GraphParams {
     pub mutual: bool,
     /// How `r_l` is computed.
     pub far: FarMethod,
+    /// Rigidity check on compatible pairs: with `Some(tau)`, a pair is compatible only if
+    /// `| |p_i - p_j| - |q_i - q_j| | <= tau * max(|p_i - p_j|, |q_i - q_j|)`. `None`: ranks only
+    /// (the paper).
+    pub rigid: Option<f64>,
 }
 
 /// The RMBP graph in CSR form.
@@ -210,7 +219,7 @@ impl Cloud<'_> {
 /// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
 /// selection key; `None` unrelated.
 #[inline]
-fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, i: usize, j: usize) -> Option<(bool, f64)> {
+fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize) -> Option<(bool, f64)> {
     let (s_ij, s_ji, t_ij, t_ji) = (s.near(i, j), s.near(j, i), t.near(i, j), t.near(j, i));
     let ds = dist2(&s.points[i], &s.points[j]);
     let dt = dist2(&t.points[i], &t.points[j]);
@@ -220,6 +229,7 @@ fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, i: usize, j: usize) -> O
     } else {
         (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
     };
+    let compat = compat && rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
     if compat {
         Some((true, ds + dt))
     } else if close_s && t.far(i, j, dt) {
@@ -270,7 +280,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                     if j as usize == i {
                         continue;
                     }
-                    match relation(&s, &t, params.mutual, i, j as usize) {
+                    match relation(&s, &t, params.mutual, params.rigid, i, j as usize) {
                         Some((true, key)) => scr.comp.push((key, j)),
                         Some((false, key)) => scr.inc.push((key, j)),
                         None => {}
@@ -413,7 +423,7 @@ mod tests {
     }
 
     fn random_matches(rng: &mut Rng, n: usize, grid: bool, dup: bool) -> (Vec<Point3>, Vec<Point3>) {
-        let mut pt = |rng: &mut Rng| -> Point3 {
+        let pt = |rng: &mut Rng| -> Point3 {
             if grid {
                 [rng.below(4) as f64, rng.below(4) as f64, rng.below(3) as f64]
             } else {
@@ -448,6 +458,7 @@ mod tests {
                     max_incompatible: 1 + rng.below(20),
                     mutual,
                     far: FarMethod::Exact,
+                    rigid: None,
                 };
                 let g = build_graph(&ps, &qs, &params);
                 let want = brute_graph(&ps, &qs, &params);
@@ -466,7 +477,7 @@ mod tests {
     fn sampled_far_with_small_cloud_is_exact() {
         let mut rng = Rng(23);
         let (ps, qs) = random_matches(&mut rng, 300, false, true);
-        let exact = GraphParams { k: 5, l: 100, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact };
+        let exact = GraphParams { k: 5, l: 100, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None };
         let sampled = GraphParams { far: FarMethod::Sampled { q: 16, exact_below: 1000, seed: 3 }, ..exact };
         assert_eq!(build_graph(&ps, &qs, &exact), build_graph(&ps, &qs, &sampled));
     }
@@ -485,7 +496,7 @@ mod tests {
             ps.push([0.05, 0.0, 0.0]);
             qs.push([rng.uniform() * 20.0, rng.uniform() * 20.0, 0.0]);
         }
-        let params = GraphParams { k: 3, l: 20, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact };
+        let params = GraphParams { k: 3, l: 20, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None };
         let g = build_graph(&ps, &qs, &params);
         assert_eq!(g.edges(), brute_graph(&ps, &qs, &params));
         // Every line match still has compatible edges to its line neighbours.
@@ -500,7 +511,7 @@ mod tests {
     fn caps_bound_degree() {
         let mut rng = Rng(9);
         let (ps, qs) = random_matches(&mut rng, 2000, false, true);
-        let params = GraphParams { k: 5, l: 100, max_compatible: 3, max_incompatible: 4, mutual: false, far: FarMethod::Sampled { q: 16, exact_below: 0, seed: 1 } };
+        let params = GraphParams { k: 5, l: 100, max_compatible: 3, max_incompatible: 4, mutual: false, far: FarMethod::Sampled { q: 16, exact_below: 0, seed: 1 }, rigid: None };
         let g = build_graph(&ps, &qs, &params);
         assert!(g.max_degree <= 7);
         assert!(g.num_compatible > 0 && g.num_incompatible > 0);

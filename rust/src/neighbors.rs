@@ -33,9 +33,7 @@
 //!   (strict). The tests check the mean and spread statistically.
 
 use crate::Point3;
-use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
-use std::num::NonZeroUsize;
 
 /// The distinct positions of one cloud and which match sits where.
 #[derive(Debug, Clone)]
@@ -113,18 +111,53 @@ pub fn dist2(a: &Point3, b: &Point3) -> f64 {
     dx * dx + dy * dy + dz * dz
 }
 
+/// Leaf size of [`SiteTree`].
+const LEAF: usize = 8;
+
+/// One kd-tree node: a leaf (`left == u32::MAX`) over `pts[lo..hi]`, or a split at `split` along
+/// `dim` with children `left` (coordinates <= split) and `right` (coordinates >= split).
+#[derive(Debug, Clone, Copy)]
+struct Node {
+    bmin: [f64; 3],
+    bmax: [f64; 3],
+    lo: u32,
+    hi: u32,
+    left: u32,
+    right: u32,
+    dim: u8,
+    split: f64,
+}
+
 /// A kd-tree over a set of distinct positions, answering "the m nearest *other* positions, in
 /// (squared distance, index) order" exactly, ties included.
+///
+/// A small purpose-built tree (median splits on the widest axis, leaves of 8 points stored
+/// contiguously): unlike a general-purpose kd-tree it orders candidates by (distance, index)
+/// while searching, so exact distance ties are broken by index without a second query, and it
+/// answers a query into a caller-owned buffer without allocating. A query first scans the leaf
+/// it falls in, then visits every other node whose bounding box is not farther than the current
+/// m-th candidate (`<=`, so tied points are still seen), nearer child first.
 pub struct SiteTree<'a> {
     positions: &'a [Point3],
-    tree: ImmutableKdTree<f64, 3>,
+    /// Points in tree (leaf) order.
+    pts: Vec<Point3>,
+    /// `ids[t]`: the index (into `positions`) of `pts[t]`.
+    ids: Vec<u32>,
+    nodes: Vec<Node>,
 }
 
 impl<'a> SiteTree<'a> {
-    /// Builds the tree. `positions` must be distinct and finite (as [`Sites`] makes them).
+    /// Builds the tree. `positions` must be finite; they should be distinct (as [`Sites`] makes
+    /// them), though repeats only cost time.
     pub fn new(positions: &'a [Point3]) -> SiteTree<'a> {
-        let tree = ImmutableKdTree::new_from_slice(positions).expect("kd-tree construction over finite points");
-        SiteTree { positions, tree }
+        let n = positions.len();
+        let mut ids: Vec<u32> = (0..n as u32).collect();
+        let mut nodes = Vec::with_capacity(2 * n / LEAF + 2);
+        if n > 0 {
+            build(positions, &mut ids, 0, &mut nodes);
+        }
+        let pts = ids.iter().map(|&i| positions[i as usize]).collect();
+        SiteTree { positions, pts, ids, nodes }
     }
 
     /// Number of positions in the tree.
@@ -139,46 +172,119 @@ impl<'a> SiteTree<'a> {
 
     /// The `m` nearest positions to `query` other than index `exclude` (pass `u32::MAX` to exclude
     /// nothing), as (squared distance, index), sorted by that pair. Fewer when the tree is smaller.
-    ///
-    /// Exact under ties: the kd-tree is asked for `m + 2` items (the excluded one may be among
-    /// them); when the item just past the cut is at the same distance as the last one kept, the
-    /// whole tie group is fetched with an inclusive radius query and sorted by index.
     pub fn nearest_other(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<(f64, u32)>) {
         out.clear();
-        let n = self.positions.len();
-        if m == 0 || n == 0 {
+        if m == 0 || self.nodes.is_empty() {
             return;
         }
-        let ask = (m + 2).min(n);
-        let res = self
-            .tree
-            .query(query)
-            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(ask).unwrap())
-            .execute();
-        out.extend(res.iter().filter(|r| r.item != exclude).map(|r| (r.distance, r.item)));
-        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        if out.len() > m {
-            // All items not returned are at distance >= the last returned. The cut at m is exact
-            // unless item m (the first dropped) ties with item m-1 and the tie group may continue
-            // beyond what was returned (i.e. the last returned item is also in the tie group).
-            let cut = out[m - 1].0;
-            let last = out[out.len() - 1].0;
-            if out[m].0 == cut && last == cut && ask < n {
-                self.fill_ties(query, exclude, m, out);
-            }
-            out.truncate(m);
+        // Seed with the leaf the query falls in (a tight first radius), then search the rest
+        // with bounding-box pruning, skipping that leaf.
+        let mut node = 0usize;
+        while self.nodes[node].left != u32::MAX {
+            let nd = &self.nodes[node];
+            node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
         }
-        // Otherwise out.len() <= m, which needs ask - 1 <= m, i.e. ask == n: everything returned.
+        self.scan_leaf(node, query, exclude, m, out);
+        self.search(0, node, query, exclude, m, out);
     }
 
-    /// Slow path of [`nearest_other`](Self::nearest_other): everything within the cut distance.
-    fn fill_ties(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<(f64, u32)>) {
-        let cut = out[m.min(out.len()) - 1].0;
-        let res = self.tree.query(query).within::<SquaredEuclidean<f64>>(cut).execute();
-        out.clear();
-        out.extend(res.iter().filter(|r| r.item != exclude).map(|r| (r.distance, r.item)));
-        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    #[inline]
+    fn scan_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
+        let nd = &self.nodes[node];
+        for t in nd.lo as usize..nd.hi as usize {
+            let id = self.ids[t];
+            if id != exclude {
+                offer(best, m, dist2(q, &self.pts[t]), id);
+            }
+        }
     }
+
+    /// Squared distance from `q` to node's bounding box.
+    #[inline]
+    fn box_dist2(&self, node: usize, q: &Point3) -> f64 {
+        let nd = &self.nodes[node];
+        let mut d2 = 0.0;
+        for d in 0..3 {
+            let e = (nd.bmin[d] - q[d]).max(q[d] - nd.bmax[d]).max(0.0);
+            d2 += e * e;
+        }
+        d2
+    }
+
+    fn search(&self, node: usize, skip: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
+        let nd = &self.nodes[node];
+        if nd.left == u32::MAX {
+            if node != skip {
+                self.scan_leaf(node, q, exclude, m, best);
+            }
+            return;
+        }
+        let (a, b) = (nd.left as usize, nd.right as usize);
+        let (da, db) = (self.box_dist2(a, q), self.box_dist2(b, q));
+        let (first, d1, second, d2) = if da <= db { (a, da, b, db) } else { (b, db, a, da) };
+        // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
+        // smaller index.
+        if best.len() < m || d1 <= best[best.len() - 1].0 {
+            self.search(first, skip, q, exclude, m, best);
+        }
+        if best.len() < m || d2 <= best[best.len() - 1].0 {
+            self.search(second, skip, q, exclude, m, best);
+        }
+    }
+}
+
+/// Inserts (d2, id) into the ascending list `best` of at most `m` entries.
+#[inline]
+fn offer(best: &mut Vec<(f64, u32)>, m: usize, d2: f64, id: u32) {
+    let less = |a: (f64, u32), b: (f64, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+    if best.len() == m {
+        if !less((d2, id), best[m - 1]) {
+            return;
+        }
+        best.pop();
+    }
+    let mut pos = best.len();
+    best.push((d2, id));
+    while pos > 0 && less((d2, id), best[pos - 1]) {
+        best[pos] = best[pos - 1];
+        pos -= 1;
+    }
+    best[pos] = (d2, id);
+}
+
+/// Builds the subtree over `ids` (a window of the full id array starting at `base`); returns its
+/// node index.
+fn build(positions: &[Point3], ids: &mut [u32], base: usize, nodes: &mut Vec<Node>) -> u32 {
+    let me = nodes.len() as u32;
+    let n = ids.len();
+    // Bounding box.
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for &i in ids.iter() {
+        let p = &positions[i as usize];
+        for d in 0..3 {
+            lo[d] = lo[d].min(p[d]);
+            hi[d] = hi[d].max(p[d]);
+        }
+    }
+    nodes.push(Node { bmin: lo, bmax: hi, lo: base as u32, hi: (base + n) as u32, left: u32::MAX, right: u32::MAX, dim: 0, split: 0.0 });
+    if n <= LEAF {
+        return me;
+    }
+    // Split the widest axis at the median.
+    let dim = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap();
+    let mid = n / 2;
+    ids.select_nth_unstable_by(mid, |&a, &b| positions[a as usize][dim].total_cmp(&positions[b as usize][dim]));
+    let split = positions[ids[mid] as usize][dim];
+    let (l, r) = ids.split_at_mut(mid);
+    let left = build(positions, l, base, nodes);
+    let right = build(positions, r, base + mid, nodes);
+    let nd = &mut nodes[me as usize];
+    nd.left = left;
+    nd.right = right;
+    nd.dim = dim as u8;
+    nd.split = split;
+    me
 }
 
 /// The k nearest other sites of every site, fixed stride.
@@ -214,19 +320,37 @@ impl KnnLists {
     }
 }
 
+/// For every site, its `m` nearest other sites (rows of `m`, site order). Queries run in tree
+/// order (neighbouring queries touch the same leaves), results are scattered back.
+fn all_nearest(tree: &SiteTree<'_>, m: usize) -> Vec<u32> {
+    let s = tree.len();
+    if m == 0 {
+        return Vec::new();
+    }
+    let mut by_tree = vec![0u32; s * m];
+    by_tree.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
+        tree.nearest_other(&tree.pts[t], tree.ids[t], m, buf);
+        for (slot, &(_, b)) in row.iter_mut().zip(buf.iter()) {
+            *slot = b;
+        }
+    });
+    let mut out = vec![0u32; s * m];
+    let mut pos_of = vec![0u32; s];
+    for (t, &id) in tree.ids.iter().enumerate() {
+        pos_of[id as usize] = t as u32;
+    }
+    out.par_chunks_mut(m).enumerate().with_min_len(256).for_each(|(a, row)| {
+        let t = pos_of[a] as usize;
+        row.copy_from_slice(&by_tree[t * m..(t + 1) * m]);
+    });
+    out
+}
+
 /// The k nearest other sites of every site (ranks 0..k), exact with ties broken by index.
 pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
     let s = tree.len();
     let stride = k.min(s.saturating_sub(1));
-    let mut neighbors = vec![0u32; s * stride];
-    if stride > 0 {
-        neighbors.par_chunks_mut(stride).enumerate().for_each_init(Vec::new, |buf, (a, row)| {
-            tree.nearest_other(&tree.positions[a], a as u32, stride, buf);
-            for (slot, &(_, b)) in row.iter_mut().zip(buf.iter()) {
-                *slot = b;
-            }
-        });
-    }
+    let neighbors = all_nearest(tree, stride);
     // Reverse lists by counting sort (ascending source order within each target).
     let mut reverse_offsets = vec![0u32; s + 1];
     for &b in &neighbors {
@@ -332,18 +456,8 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
     let sample_pos: Vec<Point3> = idx.iter().map(|&a| tree.positions[a as usize]).collect();
     let sample_tree = SiteTree::new(&sample_pos);
     let mut r2 = vec![0.0; s];
-    r2.par_iter_mut().enumerate().for_each_init(Vec::new, |buf, (a, r)| {
-        // Only the distance matters here, so the cheap path without tie fix-up is enough: the
-        // q-th smallest distance is the same whichever tied item the tree returns.
-        buf.clear();
-        let res = sample_tree
-            .tree
-            .query(&tree.positions[a])
-            .nearest_n::<SquaredEuclidean<f64>>(NonZeroUsize::new(q + 1).unwrap())
-            .execute();
-        let me = in_sample[a];
-        buf.extend(res.iter().filter(|x| x.item != me).map(|x| (x.distance, x.item)));
-        buf.sort_unstable_by(|x, y| x.0.total_cmp(&y.0));
+    r2.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (a, r)| {
+        sample_tree.nearest_other(&tree.positions[a], in_sample[a], q, buf);
         *r = buf[q - 1].0;
     });
     FarThresholds { r2, tie: vec![u32::MAX; s], exact: false }

@@ -201,7 +201,7 @@ fn py_rmbp<'py>(
 /// inlier_rmse)`.
 #[pyfunction]
 #[pyo3(name = "ransac", signature = (points_source, points_target, *, max_correspondence_distance, sampling_weights,
-    max_iterations, confidence, seed, refit))]
+    max_iterations, confidence, seed, refit, edge_length_ratio))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn py_ransac<'py>(
     py: Python<'py>,
@@ -213,11 +213,12 @@ fn py_ransac<'py>(
     confidence: f64,
     seed: u64,
     refit: bool,
+    edge_length_ratio: Option<f64>,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<bool>>, usize, f64, f64)> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let weights: Option<Vec<f64>> = sampling_weights.map(|w| w.as_array().iter().copied().collect());
-    let config = RansacConfig { max_iterations, confidence, seed, refit, ..RansacConfig::default() };
+    let config = RansacConfig { max_iterations, confidence, seed, refit, edge_length_ratio };
     let result = call_engine(py, move || {
         ransac::ransac(&source, &target, max_correspondence_distance, weights.as_deref(), &config)
     })?;

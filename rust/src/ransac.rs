@@ -364,7 +364,7 @@ where
         mean_p += Vector3::from(p) * w;
         mean_q += Vector3::from(q) * w;
     }
-    if !(total > 0.0) {
+    if total.is_nan() || total <= 0.0 {
         return None;
     }
     mean_p /= total;
@@ -721,9 +721,10 @@ mod tests {
     fn errors(estimate: &[[f64; 4]; 4], truth: &[[f64; 4]; 4]) -> (f64, f64) {
         let re = Matrix3::from_fn(|i, j| estimate[i][j]);
         let rt = Matrix3::from_fn(|i, j| truth[i][j]);
-        let cos = (((re.transpose() * rt).trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
+        // |R_e - R_t|_F = 2 sqrt(2) sin(angle / 2): accurate for tiny angles, unlike acos(trace).
+        let angle = 2.0 * ((re - rt).norm() / (2.0 * std::f64::consts::SQRT_2)).min(1.0).asin();
         let dt = (0..3).map(|i| (estimate[i][3] - truth[i][3]).powi(2)).sum::<f64>().sqrt();
-        (cos.acos().to_degrees(), dt)
+        (angle.to_degrees(), dt)
     }
 
     /// A wavy surface patch of about 4 m x 3 m x 1 m.
@@ -808,13 +809,18 @@ mod tests {
                 let backward = ransac(&p.target, &p.source, threshold, None, &config(iterations)).unwrap();
                 check(&backward, &inverse(&p.truth), &p.is_inlier, 0.5, 0.02, &format!("inverse, {what}"));
 
-                // Both clouds 1.7 km from the origin: T' = T with t' = t + o - R o.
+                // Both clouds 1.7 km from the origin. The estimate T' relates the shifted copies, so
+                // compare S(-o) T' S(o) with T: at 1.7 km, T' itself would turn any rotation error
+                // into metres of translation, which says nothing about numerical robustness.
                 let (src, tgt) = (shift(&p.source, offset), shift(&p.target, offset));
-                let r = Matrix3::from_fn(|i, j| truth[i][j]);
-                let o = Vector3::from(offset);
-                let t_shifted = Vector3::new(truth[0][3], truth[1][3], truth[2][3]) + o - r * o;
                 let shifted = ransac(&src, &tgt, threshold, None, &config(iterations)).unwrap();
-                check(&shifted, &transform(&r, &t_shifted), &p.is_inlier, 0.5, 0.02, &format!("shifted, {what}"));
+                let mut unshifted = shifted.clone();
+                let m = &mut unshifted.t_target_source;
+                let r = Matrix3::from_fn(|i, j| m[i][j]);
+                let o = Vector3::from(offset);
+                let t = Vector3::new(m[0][3], m[1][3], m[2][3]) + r * o - o;
+                *m = transform(&r, &t);
+                check(&unshifted, &p.truth, &p.is_inlier, 0.5, 0.02, &format!("shifted, {what}"));
                 // Centring makes the shifted problem the same problem: same sample choice.
                 assert_eq!(shifted.inliers, forward.inliers, "shifted vs forward inliers, {what}");
             }

@@ -1,4 +1,11 @@
 //! RMBP: robust matching by loopy belief propagation (Zhou et al. 2018, section 4).
+//!
+//! [`rmbp`] builds the graph of [`crate::graph`] (ranks from [`crate::neighbors`]), runs the
+//! loopy BP of [`crate::bp`] and thresholds the beliefs; by default inside a cascade of rounds
+//! (beyond the paper, see [`RmbpConfig::cascade`] and [`rmbp`]). Everything is deterministic and
+//! independent of the number of threads. Cost: each round is O(n log n) (kd-trees, a sort) plus
+//! O(n x edges per node x sweeps); the cascade halves n each round, so the total is about twice
+//! the first round.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
 use crate::error::check_finite;
@@ -6,13 +13,17 @@ use crate::graph::{build_graph, GraphParams};
 use crate::neighbors::FarMethod;
 use crate::{EngineError, Point3};
 
-/// Options of [`rmbp`]. `None` fields are derived from the number of matches N as the authors'
-/// implementation does (see each field).
+/// Options of [`rmbp`]. `None` fields are derived from the number of matches N of the round
+/// (see each field). Defaults that differ from the authors' implementation, and why, are noted
+/// on each field; they were chosen on the stress protocol (3DMatch demo pair, 150 true matches,
+/// uniform outliers, ratios 1/4 .. 1/256, several seeds).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct RmbpConfig {
-    /// Neighbourhood size for compatibility (rank < k). `None`: min(5, 1% of N), at least 1.
+    /// Neighbourhood size for compatibility (rank < k). `None`: 5, below N (the authors use
+    /// min(5, 1% of N); that differs only below 500 matches, where it weakened the deciding round).
     pub k: Option<usize>,
-    /// Rank beyond which two points are "far" (min rank > l). `None`: clamp(2% of N, 100, 500), below N.
+    /// Rank beyond which two points are "far" (min rank > l). `None`: clamp(2% of N, 100, 500) as
+    /// the authors, but at most N / 4 (and at least k, below N).
     pub l: Option<usize>,
     /// Cap on compatible edges per node.
     pub max_compatible: usize,
@@ -24,23 +35,50 @@ pub struct RmbpConfig {
     pub max_iterations: usize,
     /// Converged when no belief moves by more than this between sweeps.
     pub tolerance: f64,
-    /// A match is kept when its belief is >= this.
+    /// A match is kept when its belief is >= this. Default 0.52 (the paper: 0.5). With λ from
+    /// Simon's condition beliefs stay close to 0.5, so this asks for a small net margin of
+    /// compatible evidence; 0.5 kept isolated outlier groups (precision 0.8-0.9 at 1/64..1/128).
     pub belief_threshold: f64,
     /// `true`: the paper's mutual k-NN (max of both ranks < k); `false`: the authors' code, j among
     /// i's k nearest in each cloud.
     pub mutual_neighbors: bool,
     /// Cascade: re-run the filter on the upper half of the beliefs, round after round, until at most
-    /// `cascade_min_matches` remain, then the final round decides. `false`: one round, as the paper.
+    /// `cascade_min_matches` remain, then the final round decides (see [`rmbp`]). `false`: one
+    /// round, as the paper. Default `true`: without it recall collapses below ratio 1/8.
     pub cascade: bool,
-    /// Where the cascade stops halving.
+    /// Where the cascade stops halving. Default 300.
     pub cascade_min_matches: usize,
     /// The "far" test's `r_l` (distance to the l-th nearest other point) is estimated from a seeded
     /// subsample of fraction `far_sample_rank / (l + 1)` as the distance to the
     /// `far_sample_rank`-th nearest sampled point (relative rank error about
-    /// `1 / sqrt(far_sample_rank)`); see [`crate::neighbors`].
+    /// `1 / sqrt(far_sample_rank)`); see [`crate::neighbors`]. Default 16 (exact whenever
+    /// `l + 1 <= far_sample_rank`).
     pub far_sample_rank: usize,
-    /// Clouds with at most this many distinct points get the exact `r_l`.
+    /// Clouds with at most this many distinct points get the exact `r_l`. Default 0 (always
+    /// estimated; on the stress protocol exact r_l changed IP/IR by no more than seed noise).
     pub far_exact_below: usize,
+    /// With the cascade: after the deciding round, while some matches fall below the threshold,
+    /// drop them and re-run the round on the rest, at most this many times (0: off). Default 5:
+    /// once the outliers around an inlier group are gone, outliers left in it lose their
+    /// compatible support (precision at 1/64: 0.75 -> 0.88 at threshold 0.5).
+    pub refine_rounds: usize,
+    /// k of the cascade's halving rounds (`None`: as `k`). Default 16: at high outlier density an
+    /// inlier's 5 nearest points are nearly all outliers, so with k = 5 many inliers carry no
+    /// compatible evidence and are dropped by chance; a wider net in the halving rounds (whose
+    /// only job is ranking) raised recall at 1/128 from ~0.77 to ~0.9.
+    pub cascade_k: Option<usize>,
+    /// Cap on incompatible edges per node in the cascade's halving rounds (`None`: as
+    /// `max_incompatible`). Default 2 (the nearest two): in a halving round nearly every node,
+    /// inlier or outlier, has many incompatible edges to outliers, which only adds noise to the
+    /// ranking; none at all was worse.
+    pub cascade_max_incompatible: Option<usize>,
+    /// Rigidity check on compatible pairs, beyond the paper (see
+    /// [`crate::graph::GraphParams::rigid`]): pairs of matches whose point distances differ by
+    /// more than this fraction between the clouds are not compatible. Valid for rigid
+    /// registration of same-scale clouds (the paper's setting). Default `Some(0.3)`: rank-only
+    /// compatibility let small groups of outliers that happen to be rank-neighbours in both
+    /// sparse clouds support each other in the last rounds. `None`: ranks only, as the paper.
+    pub rigid_tolerance: Option<f64>,
 }
 
 impl Default for RmbpConfig {
@@ -53,12 +91,16 @@ impl Default for RmbpConfig {
             lambda: None,
             max_iterations: 100,
             tolerance: 1e-3,
-            belief_threshold: 0.5,
+            belief_threshold: 0.52,
             mutual_neighbors: false,
             cascade: true,
             cascade_min_matches: 300,
             far_sample_rank: 16,
             far_exact_below: 0,
+            refine_rounds: 5,
+            cascade_k: Some(16),
+            cascade_max_incompatible: Some(2),
+            rigid_tolerance: Some(0.3),
         }
     }
 }
@@ -91,11 +133,14 @@ pub struct RmbpResult {
 /// [`crate::bp::belief_propagation`] with the matches' own priors as unary messages (beliefs of an
 /// earlier round are *not* fed back as priors: that would count the same geometric evidence twice).
 ///
-/// With `cascade`, while more than `cascade_min_matches` matches remain, a round keeps the
-/// `max(ceil(n / 2), cascade_min_matches)` matches of highest belief (ties: lower input index
-/// first) and the next round rebuilds the graph on them alone, so the outliers thin out and
-/// the inliers' neighbourhoods fill with inliers; the round on at most `cascade_min_matches` matches
-/// decides with `belief >= belief_threshold`. A match dropped in an earlier round is an outlier and
+/// With `cascade`, while more than `cascade_min_matches` matches remain, a *halving* round (with
+/// `cascade_k` and `cascade_max_incompatible`) keeps the `max(ceil(n / 2), cascade_min_matches)`
+/// matches of highest belief (ties: lower input index first) and the next round rebuilds the
+/// graph on them alone, so the outliers thin out and the inliers' neighbourhoods fill with
+/// inliers. If more matches than that are above the threshold (many inliers), the cascade stops
+/// halving. The *deciding* round (the usual k and caps) keeps `belief >= belief_threshold`;
+/// then, up to `refine_rounds` times, the matches below the threshold are dropped and the
+/// deciding round is re-run on the rest, until none drops. A match dropped in an earlier round is an outlier and
 /// reports the belief of the round that dropped it, capped just below `belief_threshold` (at 0
 /// when the threshold is 0), so `inliers[i] == (belief[i] >= belief_threshold)` always holds.
 pub fn rmbp(
@@ -116,12 +161,26 @@ pub fn rmbp(
     let mut inliers = vec![false; n];
     let mut active: Vec<u32> = (0..n as u32).collect();
     let mut first: Option<(usize, usize)> = None;
+    let mut refine_left = if config.cascade { config.refine_rounds } else { 0 };
+    // Set when a halving round would drop matches above the threshold: the cascade stops there.
+    let mut deciding = false;
     loop {
         let m = active.len();
         let ps: Vec<Point3> = active.iter().map(|&i| points_source[i as usize]).collect();
         let pt: Vec<Point3> = active.iter().map(|&i| points_target[i as usize]).collect();
         let un: Vec<f64> = active.iter().map(|&i| unary[i as usize]).collect();
-        let graph = build_graph(&ps, &pt, &graph_params(config, m));
+        let halving = config.cascade && m > config.cascade_min_matches && !deciding;
+        let mut gp = graph_params(config, m);
+        if halving {
+            if let Some(k) = config.cascade_k {
+                gp.k = k.min(m - 1).max(1);
+                gp.l = gp.l.max(gp.k);
+            }
+            if let Some(mi) = config.cascade_max_incompatible {
+                gp.max_incompatible = mi;
+            }
+        }
+        let graph = build_graph(&ps, &pt, &gp);
         first.get_or_insert((graph.num_compatible, graph.num_incompatible));
         let lambda = config.lambda.unwrap_or_else(|| simon_lambda(graph.max_degree));
         let out = belief_propagation(
@@ -130,7 +189,22 @@ pub fn rmbp(
             &BpOptions { lambda, max_iterations: config.max_iterations, tolerance: config.tolerance },
         );
         drop(graph);
-        if !config.cascade || m <= config.cascade_min_matches {
+        let last = !halving;
+        if last {
+            // Refinement: while some of the round's matches fall below the threshold, drop them
+            // and re-run the round on the rest (at most `refine_rounds` times).
+            let kept_pos: Vec<usize> = (0..m).filter(|&p| out.belief[p] >= thr).collect();
+            let stop = refine_left == 0 || kept_pos.len() == m || kept_pos.len() < 2;
+            if !stop {
+                refine_left -= 1;
+                for (pos, &i) in active.iter().enumerate() {
+                    if out.belief[pos] < thr {
+                        belief[i as usize] = out.belief[pos];
+                    }
+                }
+                active = kept_pos.iter().map(|&p| active[p]).collect();
+                continue;
+            }
             for (pos, &i) in active.iter().enumerate() {
                 belief[i as usize] = out.belief[pos];
                 inliers[i as usize] = out.belief[pos] >= thr;
@@ -146,7 +220,14 @@ pub fn rmbp(
                 lambda,
             });
         }
-        // Upper half (at least cascade_min_matches) by belief, ties by input index.
+        // Upper half (at least cascade_min_matches) by belief, ties by input index. When more
+        // than that are above the threshold (many inliers), halving would cut true matches: the
+        // cascade stops and the next round on the same matches decides.
+        let above = out.belief.iter().filter(|&&b| b >= thr).count();
+        if above > m.div_ceil(2).max(config.cascade_min_matches) {
+            deciding = true;
+            continue;
+        }
         let keep = m.div_ceil(2).max(config.cascade_min_matches);
         let mut order: Vec<usize> = (0..m).collect();
         order.sort_by(|&a, &b| out.belief[b].total_cmp(&out.belief[a]).then(a.cmp(&b)));
@@ -159,14 +240,17 @@ pub fn rmbp(
     }
 }
 
-/// Default k: min(5, 1% of n), at least 1, below n.
+/// Default k: 5, below n. (The authors' min(5, 1% of n) only differs below 500 matches, where
+/// k = 1..4 left the deciding round of the cascade with too few compatible edges.)
 fn default_k(n: usize) -> usize {
-    (n / 100).clamp(1, 5).min(n.saturating_sub(1)).max(1)
+    5.min(n.saturating_sub(1)).max(1)
 }
 
-/// Default l: clamp(2% of n, 100, 500), at most n - 1, at least k.
+/// Default l: the authors' clamp(2% of n, 100, 500), but at most n / 4 (so "far" keeps meaning
+/// "not among the nearest quarter" on small sets; the authors' 100 is 1/3 of a 300-match round),
+/// at least k, below n.
 fn default_l(n: usize, k: usize) -> usize {
-    (n / 50).clamp(100, 500).min(n.saturating_sub(1)).max(k)
+    (n / 50).clamp(100, 500).min(n / 4).max(k).min(n.saturating_sub(1))
 }
 
 /// The graph parameters of a round on `m` matches.
@@ -180,6 +264,7 @@ fn graph_params(config: &RmbpConfig, m: usize) -> GraphParams {
         max_incompatible: config.max_incompatible,
         mutual: config.mutual_neighbors,
         far: FarMethod::Sampled { q: config.far_sample_rank, exact_below: config.far_exact_below, seed: FAR_SEED },
+        rigid: config.rigid_tolerance,
     }
 }
 
@@ -259,4 +344,178 @@ fn validate(
         return Err(out_of_range("far_sample_rank", 0, "an integer >= 1"));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Rng(u64);
+    impl Rng {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// `n_in` inliers on a wavy surface (rigid motion between clouds) then `n_out` uniform outliers.
+    fn stress(n_in: usize, n_out: usize, seed: u64) -> (Vec<Point3>, Vec<Point3>) {
+        let mut rng = Rng(seed);
+        let (c, s) = (0.5f64.cos(), 0.5f64.sin());
+        let mut ps = Vec::new();
+        let mut qs = Vec::new();
+        for _ in 0..n_in {
+            let (x, y) = (3.0 * rng.uniform(), 2.0 * rng.uniform());
+            let p = [x, y, 0.3 * (3.0 * x).sin() * (2.0 * y).cos()];
+            ps.push(p);
+            qs.push([c * p[0] - s * p[1] + 0.2, s * p[0] + c * p[1], p[2] + 0.4]);
+        }
+        for _ in 0..n_out {
+            ps.push([3.0 * rng.uniform(), 2.0 * rng.uniform(), 1.2 * rng.uniform() - 0.6]);
+            qs.push([3.6 * rng.uniform() - 1.0, 3.6 * rng.uniform(), 1.2 * rng.uniform() - 0.2]);
+        }
+        (ps, qs)
+    }
+
+    fn scores(res: &RmbpResult, n_in: usize) -> (f64, f64) {
+        let kept = res.inliers.iter().filter(|&&b| b).count();
+        let good = res.inliers[..n_in].iter().filter(|&&b| b).count();
+        (good as f64 / kept.max(1) as f64, good as f64 / n_in as f64)
+    }
+
+    #[test]
+    fn separates_stress_matches_with_and_without_cascade() {
+        for (cascade, ratio) in [(true, 16), (false, 4)] {
+            let (ps, qs) = stress(150, 150 * (ratio - 1), 1);
+            let cfg = RmbpConfig { cascade, ..RmbpConfig::default() };
+            let res = rmbp(&ps, &qs, None, &cfg).unwrap();
+            let (ip, ir) = scores(&res, 150);
+            // One round (the paper) is precise but, at the default threshold, keeps few matches.
+            let min_ir = if cascade { 0.75 } else { 0.2 };
+            assert!(ip >= 0.9 && ir >= min_ir, "cascade {cascade}: IP {ip} IR {ir}");
+            assert!(res.num_compatible > 0 && res.num_incompatible > 0);
+            assert!(res.lambda > 1.0);
+            for (b, k) in res.belief.iter().zip(&res.inliers) {
+                assert!((0.0..=1.0).contains(b));
+                assert_eq!(*k, *b >= cfg.belief_threshold);
+            }
+        }
+    }
+
+    #[test]
+    fn deterministic_across_thread_counts() {
+        let (ps, qs) = stress(300, 2700, 2);
+        let cfg = RmbpConfig::default();
+        let run = |t: usize| {
+            rayon::ThreadPoolBuilder::new().num_threads(t).build().unwrap().install(|| rmbp(&ps, &qs, None, &cfg).unwrap())
+        };
+        assert_eq!(run(1), run(4));
+    }
+
+    #[test]
+    fn small_inputs_work() {
+        for n in [2usize, 3, 5, 12] {
+            let (ps, qs) = stress(n, 0, 3);
+            for cascade in [true, false] {
+                let res = rmbp(&ps, &qs, None, &RmbpConfig { cascade, ..RmbpConfig::default() }).unwrap();
+                assert_eq!(res.belief.len(), n);
+                assert!(res.belief.iter().all(|b| (0.0..=1.0).contains(b)));
+            }
+            // Explicit k and l at the edges of their ranges.
+            let cfg = RmbpConfig { k: Some(n - 1), l: Some(n - 1), ..RmbpConfig::default() };
+            assert!(rmbp(&ps, &qs, None, &cfg).is_ok());
+        }
+    }
+
+    #[test]
+    fn heavy_duplicates_and_extreme_priors() {
+        let (mut ps, mut qs) = stress(200, 600, 4);
+        // One source point matched 50 times, and 30 exact copies of one whole match.
+        let mut rng = Rng(40);
+        for _ in 0..50 {
+            ps.push(ps[0]);
+            qs.push([3.6 * rng.uniform() - 1.0, 3.6 * rng.uniform(), 1.2 * rng.uniform() - 0.2]);
+        }
+        for _ in 0..30 {
+            ps.push(ps[1]);
+            qs.push(qs[1]);
+        }
+        let n = ps.len();
+        let prior: Vec<f64> = (0..n).map(|i| [0.0, 0.5, 1.0, 0.3][i % 4]).collect();
+        let res = rmbp(&ps, &qs, Some(&prior), &RmbpConfig { cascade: false, ..RmbpConfig::default() }).unwrap();
+        for (i, &b) in res.belief.iter().enumerate() {
+            assert!((0.0..=1.0).contains(&b));
+            if prior[i] == 0.0 {
+                assert_eq!(b, 0.0);
+            }
+            if prior[i] == 1.0 {
+                assert_eq!(b, 1.0);
+            }
+        }
+        let res = rmbp(&ps, &qs, None, &RmbpConfig::default()).unwrap();
+        // The 30 copies of inlier 1 are inliers too.
+        let good = |i: usize| i < 200 || i >= 850;
+        let kept = res.inliers.iter().filter(|&&b| b).count();
+        let kept_good = (0..n).filter(|&i| res.inliers[i] && good(i)).count();
+        let (ip, ir) = (kept_good as f64 / kept.max(1) as f64, kept_good as f64 / 230.0);
+        assert!(ip > 0.9 && ir > 0.7, "IP {ip} IR {ir}");
+    }
+
+    #[test]
+    fn cascade_caps_dropped_beliefs_below_threshold() {
+        let (ps, qs) = stress(100, 1900, 5);
+        let cfg = RmbpConfig { cascade_min_matches: 200, ..RmbpConfig::default() };
+        let res = rmbp(&ps, &qs, None, &cfg).unwrap();
+        let kept = res.inliers.iter().filter(|&&b| b).count();
+        assert!(kept <= 200);
+        for (b, k) in res.belief.iter().zip(&res.inliers) {
+            assert_eq!(*k, *b >= cfg.belief_threshold);
+        }
+    }
+
+    #[test]
+    fn errors_name_the_argument() {
+        let (ps, qs) = stress(10, 10, 6);
+        let d = RmbpConfig::default();
+        let arg = |r: Result<RmbpResult, EngineError>| r.unwrap_err().argument();
+        assert_eq!(arg(rmbp(&ps[..1], &qs[..1], None, &d)), "points_source");
+        assert_eq!(arg(rmbp(&[], &[], None, &d)), "points_source");
+        assert_eq!(arg(rmbp(&ps, &qs[..5], None, &d)), "points_target");
+        let mut bad = ps.clone();
+        bad[3][1] = f64::NAN;
+        assert!(matches!(rmbp(&bad, &qs, None, &d), Err(EngineError::NonFinite { name: "points_source", index: 10, .. })));
+        let mut bad = qs.clone();
+        bad[2][0] = f64::INFINITY;
+        assert_eq!(arg(rmbp(&ps, &bad, None, &d)), "points_target");
+        assert_eq!(arg(rmbp(&ps, &qs, Some(&[0.5; 3]), &d)), "prior");
+        let mut pr = vec![0.5; 20];
+        pr[4] = 1.5;
+        assert!(matches!(rmbp(&ps, &qs, Some(&pr), &d), Err(EngineError::OutOfRange { name: "prior", .. })));
+        pr[4] = f64::NAN;
+        assert!(matches!(rmbp(&ps, &qs, Some(&pr), &d), Err(EngineError::NonFinite { name: "prior", .. })));
+        let cfg = |f: &dyn Fn(&mut RmbpConfig)| {
+            let mut c = d;
+            f(&mut c);
+            c
+        };
+        let range = |c: RmbpConfig| match rmbp(&ps, &qs, None, &c) {
+            Err(EngineError::OutOfRange { name, .. }) => name,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(range(cfg(&|c| c.k = Some(20))), "k");
+        assert_eq!(range(cfg(&|c| c.k = Some(0))), "k");
+        assert_eq!(range(cfg(&|c| c.l = Some(20))), "l");
+        assert_eq!(range(cfg(&|c| { c.k = Some(5); c.l = Some(4) })), "l");
+        assert_eq!(range(cfg(&|c| c.lambda = Some(1.0))), "lambda");
+        assert_eq!(range(cfg(&|c| c.lambda = Some(f64::NAN))), "lambda");
+        assert_eq!(range(cfg(&|c| c.tolerance = 0.0)), "tolerance");
+        assert_eq!(range(cfg(&|c| c.belief_threshold = 1.5)), "belief_threshold");
+        assert_eq!(range(cfg(&|c| c.belief_threshold = -0.1)), "belief_threshold");
+        assert_eq!(range(cfg(&|c| c.max_iterations = 0)), "max_iterations");
+        assert_eq!(range(cfg(&|c| c.cascade_min_matches = 1)), "cascade_min_matches");
+        assert!(rmbp(&ps, &qs, None, &cfg(&|c| c.k = Some(19))).is_ok());
+    }
 }
