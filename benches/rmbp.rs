@@ -1,6 +1,6 @@
 //! Criterion benchmark of `rmbp` with the default config on stress matches: inliers on a random
 //! wavy surface (10% of N) mapped by a rigid motion, outliers uniform in each cloud's bounding box.
-//! N = 1k, 5k, 50k (and 500k with 10 samples). Run: `cargo bench --bench rmbp`.
+//! N = 1k, 5k, 50k; 500k (10 samples) with `RMBP_BENCH_LARGE=1`. Run: `cargo bench --bench rmbp`.
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion};
 use rmbp_rs::rmbp::{rmbp, RmbpConfig};
@@ -44,7 +44,7 @@ fn stress_matches(n: usize, seed: u64) -> (Vec<Point3>, Vec<Point3>) {
 fn bench_rmbp(c: &mut Criterion) {
     let config = RmbpConfig::default();
     let mut group = c.benchmark_group("rmbp");
-    group.sample_size(20).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
+    group.sample_size(10).measurement_time(Duration::from_secs(5)).warm_up_time(Duration::from_secs(1));
     for n in [1_000usize, 5_000, 50_000] {
         let (ps, qs) = stress_matches(n, n as u64);
         group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
@@ -52,6 +52,11 @@ fn bench_rmbp(c: &mut Criterion) {
         });
     }
     group.finish();
+    // 500k: criterion needs at least 10 samples; on the 2-core machine one call takes tens of
+    // seconds, so it only runs with RMBP_BENCH_LARGE=1 (keeps the default bench short).
+    if std::env::var_os("RMBP_BENCH_LARGE").is_none() {
+        return;
+    }
     let mut group = c.benchmark_group("rmbp_large");
     group.sample_size(10).measurement_time(Duration::from_secs(20)).warm_up_time(Duration::from_secs(1));
     let n = 500_000;

@@ -36,6 +36,12 @@ def rmbp(
     mutual_neighbors: bool,
     cascade: bool,
     cascade_min_matches: int,
+    cascade_k: int | None,
+    cascade_max_incompatible: int | None,
+    refine_rounds: int,
+    rigid_tolerance: float | None,
+    far_sample_rank: int,
+    far_exact_below: int,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
 def ransac(
     points_source: NDArray[np.float64],

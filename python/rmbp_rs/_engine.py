@@ -189,6 +189,12 @@ def rmbp(
         mutual_neighbors=config.mutual_neighbors,
         cascade=config.cascade,
         cascade_min_matches=config.cascade_min_matches,
+        cascade_k=config.cascade_k,
+        cascade_max_incompatible=config.cascade_max_incompatible,
+        refine_rounds=config.refine_rounds,
+        rigid_tolerance=config.rigid_tolerance,
+        far_sample_rank=config.far_sample_rank,
+        far_exact_below=config.far_exact_below,
     )
     return RMBPResult(
         belief=belief,

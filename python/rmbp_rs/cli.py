@@ -58,7 +58,7 @@ def _parser() -> argparse.ArgumentParser:
     filt = commands.add_parser("filter", help="filter a match file with RMBP")
     filt.add_argument("match_file", type=Path, help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
     filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
-    filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.5)")
+    filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
     filt.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
     from rmbp_rs.pipeline import add_register_command

@@ -82,10 +82,15 @@ def open3d_feature_ransac(
     max_correspondence_distance: float,
     max_iteration: int = 1_000_000,
     confidence: float = 0.999,
+    seed: int | None = 0,
 ) -> Any:
     """Open3D's `registration_ransac_based_on_feature_matching` with its usual checkers (edge
-    length 0.9 and distance), as in Open3D's global registration tutorial."""
+    length 0.9 and distance), as in Open3D's global registration tutorial. `seed` fixes Open3D's
+    global random generator first so that a run can be repeated (`None`: leave it)."""
     import open3d as o3d
+
+    if seed is not None:
+        o3d.utility.random.seed(seed)
 
     registration = o3d.pipelines.registration
 

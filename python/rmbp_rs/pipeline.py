@@ -265,6 +265,12 @@ class SolveConfig:
         min_inliers: fewer surviving inliers than this and the result says it failed
             (`converged=False`): the 3DMatch protocol counts a registration as positive when more
             than 20 matches survive RANSAC.
+        consensus: which matches RANSAC counts as support. `"putative"` (default): hypotheses are
+            drawn from the kept matches only, but every putative match that agrees with a
+            hypothesis counts for it, so the filter decides where to sample and cannot, by
+            rejecting true matches, make a correct pose look unsupported (on real 7-Scenes pairs
+            with 2-6% true matches RMBP keeps few of them; measured in benches/RESULTS.md).
+            `"kept"`: RANSAC sees the kept matches alone. FGR always uses the kept matches.
     """
 
     method: Literal["ransac", "fgr"] = "ransac"
@@ -272,6 +278,7 @@ class SolveConfig:
     ransac: RansacConfig = RansacConfig()
     fgr_iterations: int = 64
     min_inliers: int = 20
+    consensus: Literal["putative", "kept"] = "putative"
 
     def __post_init__(self) -> None:
         _choice("SolveConfig", "method", self.method, ("ransac", "fgr"))
@@ -279,6 +286,7 @@ class SolveConfig:
         _instance("SolveConfig", "ransac", self.ransac, RansacConfig)
         _integer("SolveConfig", "fgr_iterations", self.fgr_iterations, 1)
         _integer("SolveConfig", "min_inliers", self.min_inliers, 3)
+        _choice("SolveConfig", "consensus", self.consensus, ("putative", "kept"))
 
 
 @dataclass(frozen=True)
@@ -379,17 +387,20 @@ class SolveResult:
         inliers: (K,) bool, correspondences with residual below `max_correspondence_distance`.
         iterations: RANSAC hypotheses or FGR iterations.
         max_correspondence_distance: the inlier distance used.
+        support: when the consensus was counted over more matches than `inliers` covers (see
+            `SolveConfig.consensus`), how many agreed; `None` otherwise.
     """
 
     T_target_source: NDArray[np.float64] = field(repr=False)
     inliers: NDArray[np.bool_] = field(repr=False)
     iterations: int
     max_correspondence_distance: float
+    support: int | None = None
 
     @property
     def num_inliers(self) -> int:
-        """Number of inlier correspondences."""
-        return int(np.count_nonzero(self.inliers))
+        """Number of matches that agree with the transform (the consensus)."""
+        return int(np.count_nonzero(self.inliers)) if self.support is None else self.support
 
 
 @dataclass(frozen=True)
@@ -415,7 +426,8 @@ class RegistrationResult:
             stage's `max_correspondence_distance` under `T_target_source` (Open3D's
             `evaluate_registration`, or ICP's own when refined): the overlap.
         inlier_rmse: RMS distance of those point pairs.
-        num_inliers: kept matches that the solver counted as inliers.
+        num_inliers: matches that agree with the transform: putative ones under
+            `SolveConfig.consensus="putative"` (the default with RANSAC), else kept ones.
         keypoints_source: (Ks, 3) source keypoints (source frame).
         keypoints_target: (Kt, 3) target keypoints (target frame).
         putative_matches: (M, 2) int64 `[source keypoint, target keypoint]`, all putative matches.
@@ -944,10 +956,14 @@ def register(
     with _timed(timings, "filter"):
         filtered = filter_matches(keypoints_source, keypoints_target, matches, config.filter)
     kept_pairs = matches.pairs[filtered.kept]
-    if len(kept_pairs) < min_inliers:
+    # With putative consensus a few kept matches suffice to sample from (support is counted over
+    # all putative matches); otherwise the kept ones must reach min_inliers on their own.
+    on_putative = config.solve.method == "ransac" and config.solve.consensus == "putative"
+    needed = 3 if on_putative else min_inliers
+    if len(kept_pairs) < needed:
         timings["total"] = time.perf_counter() - start
         return _failed(
-            f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than min_inliers = {min_inliers}",
+            f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than {needed}",
             prior=filtered.prior,
             belief=filtered.belief,
             kept=filtered.kept,
@@ -960,20 +976,40 @@ def register(
         weights = None
         if config.filter.sampling_weights and filtered.belief is not None:
             weights = filtered.belief[filtered.kept]
-        solved = solve(
-            keypoints_source[kept_pairs[:, 0]],
-            keypoints_target[kept_pairs[:, 1]],
-            config.solve,
-            max_correspondence_distance=config.solve_distance,
-            sampling_weights=weights,
-        )
+        if on_putative:
+            # Samples from the kept matches only (zero weight elsewhere), support from all.
+            sample_weights = np.zeros(len(matches.pairs))
+            sample_weights[filtered.kept] = 1.0 if weights is None else np.maximum(weights, 1e-12)
+            every = solve(
+                keypoints_source[matches.pairs[:, 0]],
+                keypoints_target[matches.pairs[:, 1]],
+                config.solve,
+                max_correspondence_distance=config.solve_distance,
+                sampling_weights=sample_weights,
+            )
+            solved = SolveResult(
+                T_target_source=every.T_target_source,
+                inliers=every.inliers[filtered.kept],
+                iterations=every.iterations,
+                max_correspondence_distance=every.max_correspondence_distance,
+                support=every.num_inliers,
+            )
+        else:
+            solved = solve(
+                keypoints_source[kept_pairs[:, 0]],
+                keypoints_target[kept_pairs[:, 1]],
+                config.solve,
+                max_correspondence_distance=config.solve_distance,
+                sampling_weights=weights,
+            )
         T_target_source = solved.T_target_source
         fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, config.solve_distance)
     converged = solved.num_inliers >= min_inliers
     reason = None
     if not converged:
         reason = (
-            f"{solved.num_inliers} of {len(kept_pairs)} kept matches agree with the best transform "
+            f"{solved.num_inliers} of {len(matches) if on_putative else len(kept_pairs)} "
+            f"{'putative' if on_putative else 'kept'} matches agree with the best transform "
             f"(within {config.solve_distance:g}), fewer than min_inliers = {min_inliers}"
         )
 

@@ -39,7 +39,7 @@
 //! O(N x edges per node); the per-node candidate scan is O(Σ multiplicity of the 2(k+1) sites
 //! around a node plus their reverse lists), i.e. O(k) without repeated points.
 
-use crate::neighbors::{dist2, far_thresholds, knn_lists, FarMethod, FarThresholds, KnnLists, SiteTree, Sites};
+use crate::neighbors::{dist2, neighborhoods, FarMethod, FarThresholds, KnnLists, Sites};
 use crate::Point3;
 use rayon::prelude::*;
 
@@ -192,13 +192,6 @@ struct Cloud<'a> {
 }
 
 impl Cloud<'_> {
-    /// `near_C(i, j)`: coincident or rank(i, j) < k.
-    #[inline]
-    fn near(&self, i: usize, j: usize) -> bool {
-        let (a, b) = (self.sites.site_of[i], self.sites.site_of[j]);
-        a == b || self.knn.contains(a, b)
-    }
-
     /// `min(rank(i, j), rank(j, i)) > l`.
     #[inline]
     fn far(&self, i: usize, j: usize, d2: f64) -> bool {
@@ -206,21 +199,33 @@ impl Cloud<'_> {
         a != b && self.far.is_far(a, b, d2) && self.far.is_far(b, a, d2)
     }
 
-    /// Pushes every match whose site is `i`'s site, in its k-NN list or in its reverse list.
-    fn candidates(&self, i: usize, out: &mut Vec<u32>) {
+    /// Pushes every match whose site is `i`'s site, in its k-NN list or in its reverse list, as
+    /// `(j << 4) | tags`: `fwd` when `near_C(i, j)` (own site or k-NN list), `back` when
+    /// `near_C(j, i)` (own site or reverse list). The lists say which relation holds, so no
+    /// membership test is needed later.
+    fn candidates(&self, i: usize, fwd: u64, back: u64, out: &mut Vec<u64>) {
         let a = self.sites.site_of[i];
-        out.extend_from_slice(self.sites.members_of(a));
-        for &b in self.knn.of(a).iter().chain(self.knn.reverse_of(a)) {
-            out.extend_from_slice(self.sites.members_of(b));
+        out.extend(self.sites.members_of(a).iter().map(|&j| ((j as u64) << 4) | fwd | back));
+        for &b in self.knn.of(a) {
+            out.extend(self.sites.members_of(b).iter().map(|&j| ((j as u64) << 4) | fwd));
+        }
+        for &b in self.knn.reverse_of(a) {
+            out.extend(self.sites.members_of(b).iter().map(|&j| ((j as u64) << 4) | back));
         }
     }
 }
 
+/// Tag bits of a candidate: near_S(i, j), near_S(j, i), near_T(i, j), near_T(j, i).
+const S_IJ: u64 = 1;
+const S_JI: u64 = 2;
+const T_IJ: u64 = 4;
+const T_JI: u64 = 8;
+
 /// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
 /// selection key; `None` unrelated.
 #[inline]
-fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize) -> Option<(bool, f64)> {
-    let (s_ij, s_ji, t_ij, t_ji) = (s.near(i, j), s.near(j, i), t.near(i, j), t.near(j, i));
+fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize, tags: u64) -> Option<(bool, f64)> {
+    let (s_ij, s_ji, t_ij, t_ji) = (tags & S_IJ != 0, tags & S_JI != 0, tags & T_IJ != 0, tags & T_JI != 0);
     let ds = dist2(&s.points[i], &s.points[j]);
     let dt = dist2(&t.points[i], &t.points[j]);
     let (close_s, close_t, compat) = if mutual {
@@ -245,21 +250,20 @@ fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: u
 pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &GraphParams) -> MatchGraph {
     assert_eq!(points_source.len(), points_target.len());
     let n = points_source.len();
+    let prof = crate::rmbp::profiling();
+    let t0 = std::time::Instant::now();
     let (ss, st) = rayon::join(|| Sites::new(points_source), || Sites::new(points_target));
-    let make = |sites: &Sites| -> (KnnLists, FarThresholds) {
-        let tree = SiteTree::new(&sites.positions);
-        let knn = knn_lists(&tree, params.k);
-        let far = far_thresholds(&tree, params.l, params.far);
-        (knn, far)
-    };
+    let t_sites = t0.elapsed();
+    let make = |sites: &Sites| -> (KnnLists, FarThresholds) { neighborhoods(&sites.positions, params.k, params.l, params.far) };
     let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
+    let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
     let s = Cloud { points: points_source, sites: &ss, knn: knn_s, far: far_s };
     let t = Cloud { points: points_target, sites: &st, knn: knn_t, far: far_t };
 
     // Pass 1: each node's selection, encoded (j << 1) | compatible, ascending.
     struct Scratch {
-        cand: Vec<u32>,
+        cand: Vec<u64>,
         comp: Vec<(f64, u32)>,
         inc: Vec<(f64, u32)>,
     }
@@ -270,17 +274,24 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
             || Scratch { cand: Vec::new(), comp: Vec::new(), inc: Vec::new() },
             |scr, i| {
                 scr.cand.clear();
-                s.candidates(i, &mut scr.cand);
-                t.candidates(i, &mut scr.cand);
+                s.candidates(i, S_IJ, S_JI, &mut scr.cand);
+                t.candidates(i, T_IJ, T_JI, &mut scr.cand);
                 scr.cand.sort_unstable();
-                scr.cand.dedup();
                 scr.comp.clear();
                 scr.inc.clear();
-                for &j in &scr.cand {
+                let mut c = 0;
+                while c < scr.cand.len() {
+                    // Merge the tags of all entries for the same j.
+                    let j = (scr.cand[c] >> 4) as u32;
+                    let mut tags = 0;
+                    while c < scr.cand.len() && (scr.cand[c] >> 4) as u32 == j {
+                        tags |= scr.cand[c] & 15;
+                        c += 1;
+                    }
                     if j as usize == i {
                         continue;
                     }
-                    match relation(&s, &t, params.mutual, params.rigid, i, j as usize) {
+                    match relation(&s, &t, params.mutual, params.rigid, i, j as usize, tags) {
                         Some((true, key)) => scr.comp.push((key, j)),
                         Some((false, key)) => scr.inc.push((key, j)),
                         None => {}
@@ -326,7 +337,19 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
         })
         .collect();
     drop(selections);
-    from_rows(&rows, far_exact)
+    let g = from_rows(&rows, far_exact);
+    if prof {
+        let t_all = t0.elapsed();
+        eprintln!(
+            "  graph n={n} k={} l={}: sites {:.2} ms, tree+knn+far {:.2} ms, edges {:.2} ms",
+            params.k,
+            params.l,
+            t_sites.as_secs_f64() * 1e3,
+            (t_nb - t_sites).as_secs_f64() * 1e3,
+            (t_all - t_nb).as_secs_f64() * 1e3
+        );
+    }
+    g
 }
 
 #[cfg(test)]

@@ -9,19 +9,22 @@
 //! thread count, the CPU's instruction set or the tile sizes.
 //!
 //! # How (the blocked kernel)
+//! 0. Bitwise-identical rows (e.g. all-zero descriptors) are grouped first and each group matched
+//!    once as its first row: exact ties between copies would otherwise defeat step 2.
 //! 1. Tiles of the approximate distance `A = |s|^2 + |t|^2 - 2 s.t` come from an `f32` SGEMM
 //!    (`gemm` crate, single-threaded per tile, AVX-512/AVX2 picked at run time). One pass over
-//!    each tile keeps the [`CANDIDATES`] best `(A, index)` of every source row *and* of every
-//!    target column, so the product is done once for both directions and the `N x M` matrix is
-//!    never stored (one `TILE_ROWS x TILE_COLS` buffer per worker).
+//!    each tile keeps the [`ROW_CANDIDATES`] best `(A, index)` of every source row *and* the
+//!    [`COL_CANDIDATES`] best of every target column, so the product is done once for both
+//!    directions and the `N x M` matrix is never stored (one `TILE_ROWS x TILE_COLS` buffer per
+//!    worker).
 //! 2. The norms that enter `A` are shrunk by the SGEMM's worst-case rounding error (and rounded
 //!    down), which makes `A` a proven *lower bound* of the exact distance `D` for every pair (see
-//!    [`ErrorBound`]). The candidates are re-ranked with exact distances. If the largest
+//!    `ErrorBound`). The candidates are re-ranked with exact distances. If the largest
 //!    candidate's `A` is above the exact distance we need (1st or 2nd), every non-candidate is
 //!    strictly farther (`D >= A >= A_K > D_needed`), so the exact answer is among the
-//!    candidates; otherwise that row or column falls back to an exact scan (rare: many exact ties,
-//!    e.g. duplicated descriptors).
-//! 3. Rayon runs the tiles in parallel. Per-worker column partials are merged as top-K sets under
+//!    candidates; otherwise that row or column falls back to an exact scan (rare: distinct
+//!    vectors at equal distances within rounding, e.g. small-integer descriptors).
+//! 3. Rayon runs the tiles in parallel. Per-thread column partials are merged as top-K sets under
 //!    the total order `(A, index)`: the top-K of a union does not depend on how it was split, so
 //!    the candidates, and the result, are the same for any thread count.
 //!
@@ -1348,6 +1351,21 @@ mod tests {
                 .collect();
             assert!(runs.windows(2).all(|w| w[0] == w[1]), "dim {dim}: {:?}", Isa::all_supported());
         }
+    }
+
+    #[test]
+    fn every_distance_variant_is_bit_identical() {
+        let mut rng = Rng(8);
+        #[cfg(target_arch = "x86_64")]
+        if let Isa::Avx512 = Isa::detect() {
+            for len in (1..=40).chain([127, 128, 1000, 1024]) {
+                for _ in 0..20 {
+                    let (a, b) = (random(&mut rng, 1, len), random(&mut rng, 1, len));
+                    assert_eq!(Avx512Dist::sq_dist(&a, &b).to_bits(), sq_dist_body(&a, &b).to_bits(), "len {len}");
+                }
+            }
+        }
+        let _ = &mut rng;
     }
 
     #[test]

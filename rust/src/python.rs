@@ -149,7 +149,8 @@ fn py_putative_matches<'py>(
 /// `(belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda)`.
 #[pyfunction]
 #[pyo3(name = "rmbp", signature = (points_source, points_target, prior, *, k, l, max_compatible, max_incompatible,
-    lambda_, max_iterations, tolerance, belief_threshold, mutual_neighbors, cascade, cascade_min_matches))]
+    lambda_, max_iterations, tolerance, belief_threshold, mutual_neighbors, cascade, cascade_min_matches,
+    cascade_k, cascade_max_incompatible, refine_rounds, rigid_tolerance, far_sample_rank, far_exact_below))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn py_rmbp<'py>(
     py: Python<'py>,
@@ -167,6 +168,12 @@ fn py_rmbp<'py>(
     mutual_neighbors: bool,
     cascade: bool,
     cascade_min_matches: usize,
+    cascade_k: Option<usize>,
+    cascade_max_incompatible: Option<usize>,
+    refine_rounds: usize,
+    rigid_tolerance: Option<f64>,
+    far_sample_rank: usize,
+    far_exact_below: usize,
 ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64)> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
@@ -183,7 +190,12 @@ fn py_rmbp<'py>(
         mutual_neighbors,
         cascade,
         cascade_min_matches,
-        ..RmbpConfig::default()
+        cascade_k,
+        cascade_max_incompatible,
+        refine_rounds,
+        rigid_tolerance,
+        far_sample_rank,
+        far_exact_below,
     };
     let result = call_engine(py, move || rmbp::rmbp(&source, &target, prior.as_deref(), &config))?;
     Ok((

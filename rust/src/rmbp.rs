@@ -57,8 +57,9 @@ pub struct RmbpConfig {
     /// Clouds with at most this many distinct points get the exact `r_l`. Default 0 (always
     /// estimated; on the stress protocol exact r_l changed IP/IR by no more than seed noise).
     pub far_exact_below: usize,
-    /// With the cascade: after the deciding round, while some matches fall below the threshold,
-    /// drop them and re-run the round on the rest, at most this many times (0: off). Default 5:
+    /// With the cascade: after the deciding round, while some matches (at least 0.5% of the
+    /// round) fall below the threshold, drop them and re-run the round on the rest, at most this
+    /// many times (0: off). Default 5:
     /// once the outliers around an inlier group are gone, outliers left in it lose their
     /// compatible support (precision at 1/64: 0.75 -> 0.88 at threshold 0.5).
     pub refine_rounds: usize,
@@ -75,7 +76,7 @@ pub struct RmbpConfig {
     /// Rigidity check on compatible pairs, beyond the paper (see
     /// [`crate::graph::GraphParams::rigid`]): pairs of matches whose point distances differ by
     /// more than this fraction between the clouds are not compatible. Valid for rigid
-    /// registration of same-scale clouds (the paper's setting). Default `Some(0.3)`: rank-only
+    /// registration of same-scale clouds (the paper's setting). Default `Some(0.2)` (0.3 gave IP 0.94 at 1/128 on the stress protocol; 0.2 gave 0.97 there and 0.976 vs 0.947 on the held-out redkitchen pair): rank-only
     /// compatibility let small groups of outliers that happen to be rank-neighbours in both
     /// sparse clouds support each other in the last rounds. `None`: ranks only, as the paper.
     pub rigid_tolerance: Option<f64>,
@@ -100,7 +101,7 @@ impl Default for RmbpConfig {
             refine_rounds: 5,
             cascade_k: Some(16),
             cascade_max_incompatible: Some(2),
-            rigid_tolerance: Some(0.3),
+            rigid_tolerance: Some(0.2),
         }
     }
 }
@@ -140,9 +141,13 @@ pub struct RmbpResult {
 /// inliers. If more matches than that are above the threshold (many inliers), the cascade stops
 /// halving. The *deciding* round (the usual k and caps) keeps `belief >= belief_threshold`;
 /// then, up to `refine_rounds` times, the matches below the threshold are dropped and the
-/// deciding round is re-run on the rest, until none drops. A match dropped in an earlier round is an outlier and
-/// reports the belief of the round that dropped it, capped just below `belief_threshold` (at 0
-/// when the threshold is 0), so `inliers[i] == (belief[i] >= belief_threshold)` always holds.
+/// deciding round is re-run on the rest, until fewer than 0.5% of the round (or none) drop.
+///
+/// A match dropped in an earlier round is an outlier and reports the belief of the round that
+/// dropped it, capped just below `belief_threshold` (at 0 when the threshold is 0) for halving
+/// rounds (below the threshold already for refinement rounds), so
+/// `inliers[i] == (belief[i] >= belief_threshold)` always holds. `iterations`, `converged` and
+/// `lambda` describe the last round; `num_compatible` / `num_incompatible` the first graph.
 pub fn rmbp(
     points_source: &[Point3],
     points_target: &[Point3],
@@ -180,7 +185,9 @@ pub fn rmbp(
                 gp.max_incompatible = mi;
             }
         }
+        let t_round = std::time::Instant::now();
         let graph = build_graph(&ps, &pt, &gp);
+        let t_graph = t_round.elapsed();
         first.get_or_insert((graph.num_compatible, graph.num_incompatible));
         let lambda = config.lambda.unwrap_or_else(|| simon_lambda(graph.max_degree));
         let out = belief_propagation(
@@ -188,13 +195,25 @@ pub fn rmbp(
             &un,
             &BpOptions { lambda, max_iterations: config.max_iterations, tolerance: config.tolerance },
         );
+        if profiling() {
+            eprintln!(
+                " round m={m} halving={halving}: graph {:.2} ms, bp {:.2} ms ({} sweeps, {} slots)",
+                t_graph.as_secs_f64() * 1e3,
+                (t_round.elapsed() - t_graph).as_secs_f64() * 1e3,
+                out.iterations,
+                graph.neighbors.len()
+            );
+        }
         drop(graph);
         let last = !halving;
         if last {
             // Refinement: while some of the round's matches fall below the threshold, drop them
             // and re-run the round on the rest (at most `refine_rounds` times).
             let kept_pos: Vec<usize> = (0..m).filter(|&p| out.belief[p] >= thr).collect();
-            let stop = refine_left == 0 || kept_pos.len() == m || kept_pos.len() < 2;
+            // Stop when nothing (or under 0.5% of the round) drops: another round would not
+            // change the neighbourhoods measurably.
+            let dropped = m - kept_pos.len();
+            let stop = refine_left == 0 || dropped == 0 || dropped * 200 < m || kept_pos.len() < 2;
             if !stop {
                 refine_left -= 1;
                 for (pos, &i) in active.iter().enumerate() {
@@ -240,6 +259,12 @@ pub fn rmbp(
     }
 }
 
+/// Whether per-phase timings are printed to stderr (env var `RMBP_PROFILE` set).
+pub(crate) fn profiling() -> bool {
+    static P: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *P.get_or_init(|| std::env::var_os("RMBP_PROFILE").is_some())
+}
+
 /// Default k: 5, below n. (The authors' min(5, 1% of n) only differs below 500 matches, where
 /// k = 1..4 left the deciding round of the cascade with too few compatible edges.)
 fn default_k(n: usize) -> usize {
@@ -269,7 +294,7 @@ fn graph_params(config: &RmbpConfig, m: usize) -> GraphParams {
 }
 
 /// Seed of the r_l subsample (fixed: the filter is deterministic).
-const FAR_SEED: u64 = 0x5EED_0F_0DD5;
+const FAR_SEED: u64 = 0x5E_ED0F_0DD5;
 
 fn out_of_range(name: &'static str, value: impl std::fmt::Display, expected: &str) -> EngineError {
     EngineError::OutOfRange { name, value: value.to_string(), expected: expected.to_string() }
@@ -324,14 +349,14 @@ fn validate(
         }
     }
     if let Some(lambda) = config.lambda {
-        if !(lambda > 1.0) || !lambda.is_finite() {
+        if !lambda.is_finite() || lambda <= 1.0 {
             return Err(out_of_range("lambda", lambda, "a finite number > 1"));
         }
     }
     if config.max_iterations == 0 {
         return Err(out_of_range("max_iterations", 0, "an integer >= 1"));
     }
-    if !(config.tolerance > 0.0) || !config.tolerance.is_finite() {
+    if !config.tolerance.is_finite() || config.tolerance <= 0.0 {
         return Err(out_of_range("tolerance", config.tolerance, "a finite number > 0"));
     }
     if !(0.0..=1.0).contains(&config.belief_threshold) {
