@@ -12,13 +12,7 @@ use std::time::Duration;
 /// splitmix64 + Box-Muller: the bench's own seeded generator of unit descriptors.
 fn unit_descriptors(n: usize, dim: usize, seed: u64) -> Vec<f32> {
     let mut state = seed;
-    let mut next = move || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let mut next = move || rmbp_rs::rng::unit(&mut state);
     let mut v: Vec<f32> = (0..n * dim)
         .map(|_| {
             let u = next().max(1e-300);

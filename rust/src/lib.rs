@@ -21,6 +21,7 @@ pub mod matching;
 pub mod neighbors;
 pub mod ransac;
 pub mod rmbp;
+pub mod rng;
 
 #[cfg(feature = "python")]
 mod python;

@@ -412,14 +412,7 @@ impl FarThresholds {
     }
 }
 
-/// splitmix64: a tiny, good, seeded generator (for the subsample only).
-fn splitmix64(state: &mut u64) -> u64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
+use crate::rng::splitmix64;
 
 /// `r_l` for every site of `tree` (see the module doc for what exactly is computed).
 pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarThresholds {

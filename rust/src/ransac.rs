@@ -21,7 +21,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use crate::{EngineError, Point3};
+use crate::{rng, EngineError, Point3};
 
 /// Options of [`ransac`]; the defaults are documented on `rmbp_rs.RansacConfig` in Python too.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -440,22 +440,13 @@ struct SplitMix64 {
 }
 
 impl SplitMix64 {
-    const GAMMA: u64 = 0x9E37_79B9_7F4A_7C15;
-
-    fn mix(mut z: u64) -> u64 {
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
     /// The stream of hypothesis `h` depends on `(seed, h)` only, never on which thread runs it.
     fn for_hypothesis(seed: u64, h: u64) -> Self {
-        SplitMix64 { state: Self::mix(seed ^ Self::mix(h.wrapping_add(Self::GAMMA))) }
+        SplitMix64 { state: rng::mix(seed ^ rng::mix(h.wrapping_add(rng::GAMMA))) }
     }
 
     fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(Self::GAMMA);
-        Self::mix(self.state)
+        rng::splitmix64(&mut self.state)
     }
 
     /// Uniform in `0..n` by Lemire's multiply-shift (bias below n / 2^64, irrelevant here).
