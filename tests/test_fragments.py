@@ -349,9 +349,15 @@ def test_load_errors(fragment_600: Fragment, tmp_path: Path) -> None:
     (tmp_path / "frag.json").write_text(manifest)
 
     ply = (tmp_path / "frag.ply").read_bytes()
-    # Open3D reads a truncated PLY with the header's point count (the rest zeros): the digest catches it.
-    (tmp_path / "frag.ply").write_bytes(ply[: len(ply) // 3])
+    # Corrupted point data with an intact header (the point count still agrees): only the digest
+    # can catch it. (A truncated file is caught too, by the count or the digest, depending on how
+    # Open3D fills what is missing, which is why this test corrupts instead.)
+    third = len(ply) // 3
+    (tmp_path / "frag.ply").write_bytes(ply[: 2 * third] + bytes(len(ply) - 2 * third))
     with pytest.raises(InvalidInputError, match=r"frag\.ply.* does not match the points_sha256 of its manifest"):
+        load_fragment(tmp_path / "frag")
+    (tmp_path / "frag.ply").write_bytes(ply[:third])
+    with pytest.raises(InvalidInputError, match=r"frag\.ply"):
         load_fragment(tmp_path / "frag")
     fewer = Fragment(**{**vars(fragment_600), "points": fragment_600.points[:100]})
     save_fragment(fewer, tmp_path / "fewer")

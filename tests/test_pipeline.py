@@ -96,7 +96,8 @@ def test_default_pipeline_registers_the_kitchen_pair(default_result, kitchen):
     assert result.converged and result.reason is None
     assert_pose(result.T_target_source, kitchen["T_target_source"], "FPFH + RMBP + RANSAC")
     assert result.num_inliers >= result.config.solve.min_inliers
-    assert result.num_inliers == int(result.inliers.sum())
+    # Consensus over all putative matches (SolveConfig.consensus="putative"): at least the kept inliers.
+    assert result.num_inliers >= int(result.inliers.sum()) > 0
     # About 55% of bin 4 lies within 5 cm of bin 0 under the ground truth.
     assert result.fitness > 0.4 and 0 < result.inlier_rmse < result.parameters["solve_max_correspondence_distance"]
     # The evidence is all there and consistent.
@@ -262,7 +263,7 @@ def test_unrelated_clouds_fail_with_a_reason():
     rng = np.random.default_rng(7)
     result = register(rng.uniform(0, 2, (20_000, 3)), rng.uniform(0, 2, (20_000, 3)))
     assert not result.converged
-    assert result.reason and "min_inliers" in result.reason
+    assert result.reason and ("min_inliers" in result.reason or "RANSAC sample" in result.reason)
     assert result.num_inliers < result.config.solve.min_inliers
 
 

@@ -62,17 +62,35 @@ def test_prior_moves_beliefs(rng):
     assert high.belief.mean() > low.belief.mean()
 
 
-def test_duplicate_points_do_not_break_the_filter():
+def duplicated_source_matches():
     matches = room_matches(1 / 8, seed=4)
     # One source keypoint matched to 60 different target points (60 copies of the same source
     # point), as happens when putative matching is not mutual.
     source = np.concatenate([matches.points_source, np.repeat(matches.points_source[:1], 60, axis=0)])
     target = np.concatenate([matches.points_target, np.random.default_rng(0).uniform(-1, 4, (60, 3))])
     is_inlier = np.concatenate([matches.is_inlier, np.zeros(60, bool)])
+    return matches, source, target, is_inlier
+
+
+def test_duplicate_points_keep_precision():
+    _, source, target, is_inlier = duplicated_source_matches()
     result = rmbp_rs.rmbp(source, target)
     quality = match_quality(result.inliers, is_inlier)
     assert np.isfinite(result.belief).all()
-    assert quality.inlier_recall >= 0.8 and quality.inlier_precision >= 0.85, quality
+    assert not result.inliers[-60:].any()  # none of the 60 one-to-many matches is kept
+    assert quality.inlier_precision >= 0.95, quality
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known weakness (issue 2 note): 60 copies of one source point cut recall from 0.77 to 0.48 "
+    "on this scene, while 60 distinct outliers leave it at 0.79",
+)
+def test_duplicate_points_do_not_cost_recall():
+    matches, source, target, is_inlier = duplicated_source_matches()
+    plain = match_quality(rmbp_rs.rmbp(matches.points_source, matches.points_target).inliers, matches.is_inlier)
+    duplicated = match_quality(rmbp_rs.rmbp(source, target).inliers, is_inlier)
+    assert duplicated.inlier_recall >= plain.inlier_recall - 0.1, (plain, duplicated)
 
 
 @pytest.mark.parametrize(

@@ -963,7 +963,8 @@ def register(
     if len(kept_pairs) < needed:
         timings["total"] = time.perf_counter() - start
         return _failed(
-            f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than {needed}",
+            f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than "
+            + (f"the {needed} a RANSAC sample needs" if on_putative else f"min_inliers = {min_inliers}"),
             prior=filtered.prior,
             belief=filtered.belief,
             kept=filtered.kept,
