@@ -166,7 +166,7 @@ def run_registration_demo(
     registered (FPFH + RMBP + RANSAC), and compared with the truth from the camera poses.
     `inverse` registers the first fragment into the second instead."""
     from rmbp_rs.fragments import build_fragment, fragment_ground_truth, fragment_overlap
-    from rmbp_rs.pipeline import register
+    from rmbp_rs.pipeline import inlier_mask, register
     from rmbp_rs.synthetic import render_sequence
 
     seconds: dict[str, float] = {}
@@ -192,9 +192,7 @@ def run_registration_demo(
         if png is not None:
             from rmbp_rs.render import render_registration_png
 
-            mask = np.zeros(len(result.putative_matches), dtype=bool)
-            kept_rows = np.flatnonzero(result.kept)
-            mask[kept_rows[result.inliers]] = True
+            mask = inlier_mask(result)
             render_registration_png(
                 png,
                 np.asarray(source.points),

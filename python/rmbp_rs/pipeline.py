@@ -1228,7 +1228,7 @@ def run_register(args: argparse.Namespace) -> int:
                 keypoints_source=result.keypoints_source,
                 keypoints_target=result.keypoints_target,
                 correspondence_set_kept=result.correspondence_set[result.inliers],
-                correspondence_set_rejected=result.putative_matches[~_inlier_mask(result)],
+                correspondence_set_rejected=result.putative_matches[~inlier_mask(result)],
                 title=title,
                 protect=inputs,
             )
@@ -1250,7 +1250,7 @@ def run_register(args: argparse.Namespace) -> int:
     return 0 if result.converged else 1
 
 
-def _inlier_mask(result: RegistrationResult) -> NDArray[np.bool_]:
+def inlier_mask(result: RegistrationResult) -> NDArray[np.bool_]:
     """(M,) bool over the putative matches: kept by the filter and an inlier of the solver."""
     mask = np.zeros(result.num_putative, dtype=bool)
     kept_rows = np.flatnonzero(result.kept)
