@@ -36,6 +36,7 @@ from rmbp_rs.pipeline import (  # noqa: E402
     compute_descriptors,
     detect_keypoints,
     downsample,
+    keypoint_fitness,
     load_cloud,
     read_3dmatch_log,
     register,
@@ -144,6 +145,9 @@ def test_numpy_pointcloud_path_and_duck_typed_inputs_agree(default_result, kitch
         ("no filter", RegistrationConfig(filter=FilterConfig(method="none"))),
         ("RMBP + FGR", RegistrationConfig(solve=SolveConfig(method="fgr"))),
         ("RMBP + RANSAC + ICP", RegistrationConfig(refine=RefineConfig(icp=True))),
+        ("support, not fitness, picks the pose", RegistrationConfig(solve=SolveConfig(verify="support"))),
+        ("support over the mutual matches", RegistrationConfig(solve=SolveConfig(consensus="putative"))),
+        ("samples from kept matches only", RegistrationConfig(solve=SolveConfig(unkept_weight=0.0))),
     ],
 )
 def test_variants_run_through_the_same_pipeline(name, config, kitchen, default_result):
@@ -250,6 +254,10 @@ def test_voxel_size_must_be_positive(voxel_size):
         (lambda: SolveConfig(method="icp"), "SolveConfig.method"),
         (lambda: SolveConfig(min_inliers=2), "SolveConfig.min_inliers"),
         (lambda: SolveConfig(max_correspondence_distance=-1.0), "SolveConfig.max_correspondence_distance"),
+        (lambda: SolveConfig(consensus="all"), "SolveConfig.consensus"),
+        (lambda: SolveConfig(unkept_weight=-0.1), "SolveConfig.unkept_weight"),
+        (lambda: SolveConfig(unkept_weight=float("nan")), "SolveConfig.unkept_weight"),
+        (lambda: SolveConfig(verify="inliers"), "SolveConfig.verify"),
         (lambda: RefineConfig(icp=1), "RefineConfig.icp"),
         (lambda: RegistrationConfig(solve=FilterConfig()), "RegistrationConfig.solve"),
     ],
@@ -257,6 +265,31 @@ def test_voxel_size_must_be_positive(voxel_size):
 def test_config_validation_names_the_field(build, field):
     with pytest.raises(InvalidInputError, match=field.replace(".", r"\.")):
         build()
+
+
+def test_keypoint_fitness_is_open3d_evaluate_registration():
+    import open3d as o3d
+
+    rng = np.random.default_rng(5)
+    source, target = rng.uniform(0, 1, (3000, 3)), rng.uniform(0, 1, (2500, 3))
+    shift = np.eye(4)
+    shift[:3, 3] = [0.01, -0.02, 0.0]
+    hypotheses = np.stack([shift, np.eye(4)])
+    fitness, rmse = keypoint_fitness(source, target, hypotheses, max_correspondence_distance=0.03)
+    cloud = lambda x: o3d.geometry.PointCloud(o3d.utility.Vector3dVector(x))  # noqa: E731
+    for h, T in enumerate(hypotheses):
+        expected = o3d.pipelines.registration.evaluate_registration(cloud(source), cloud(target), 0.03, T)
+        assert fitness[h] == pytest.approx(expected.fitness, abs=1e-12)
+        assert rmse[h] == pytest.approx(expected.inlier_rmse, rel=1e-9)
+
+
+def test_default_solve_verifies_several_hypotheses(default_result):
+    parameters = default_result.parameters
+    assert parameters["num_hypotheses"] > 1
+    assert 0 <= parameters["chosen_hypothesis"] < parameters["num_hypotheses"]
+    # Every source keypoint's nearest target is a candidate, more than the mutual matches.
+    assert parameters["num_consensus_candidates"] == len(default_result.keypoints_source) > default_result.num_putative
+    assert default_result.num_inliers >= default_result.config.solve.min_inliers
 
 
 def test_unrelated_clouds_fail_with_a_reason():

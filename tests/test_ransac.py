@@ -87,12 +87,35 @@ def test_sampling_weights_focus_on_inliers(rng):
     assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
 
 
+def test_several_distinct_hypotheses_include_a_weaker_true_motion(rng):
+    # 60 matches follow a decoy motion, 40 the true one: the decoy wins on support; the true
+    # motion must still be reported among the best distinct hypotheses, each refitted. (200k
+    # samples hold about 12 from the 40; random samples almost never fit their own 3 points.)
+    decoy = make_transform([1, -0.3, 0.4], 75.0, [-0.6, 0.4, 0.1])
+    source, target, _ = correspondences(rng, CASES[0], count=1000, inlier_ratio=0.0)
+    rows = rng.permutation(1000)
+    target[rows[:40]] = transform_points(CASES[0], source[rows[:40]])
+    target[rows[40:100]] = transform_points(decoy, source[rows[40:100]])
+    config = rmbp_rs.RansacConfig(max_iterations=200_000, confidence=1.0, num_hypotheses=8)
+    result = rmbp_rs.ransac(source, target, max_correspondence_distance=0.02, config=config)
+    assert 2 <= len(result.hypotheses) <= 8 and result.hypotheses.shape[1:] == (4, 4)
+    np.testing.assert_array_equal(result.hypotheses[0], result.T_target_source)
+    assert result.hypothesis_inliers[0] == result.inliers.sum()
+    assert (np.diff(result.hypothesis_inliers) <= 0).all()
+    assert pose_errors(result.T_target_source, decoy)[0] < 1.0
+    errors = [pose_errors(T, CASES[0]) for T in result.hypotheses]
+    assert any(r < 1.0 and t < 0.02 for r, t in errors), errors
+    single = rmbp_rs.ransac(source, target, max_correspondence_distance=0.02, config=rmbp_rs.RansacConfig(max_iterations=200_000, confidence=1.0))
+    assert len(single.hypotheses) == 1
+
+
 def test_no_consensus_is_reported_not_hidden(rng):
     # Three collinear correspondences: no rigid transform is determined.
     source = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
     result = rmbp_rs.ransac(source, source + 0.5, max_correspondence_distance=0.01)
     assert not result.converged
     assert result.fitness == 0.0 and not result.inliers.any()
+    assert len(result.hypotheses) == 0 and len(result.hypothesis_inliers) == 0
 
 
 @pytest.mark.parametrize(
@@ -119,7 +142,10 @@ def test_bad_input_names_the_argument(kwargs, match):
         rmbp_rs.ransac(source, target, **arguments)
 
 
-@pytest.mark.parametrize("field,value", [("max_iterations", 0), ("confidence", 0.0), ("confidence", 1.5), ("seed", -1), ("refit", "yes")])
+@pytest.mark.parametrize(
+    "field,value",
+    [("max_iterations", 0), ("confidence", 0.0), ("confidence", 1.5), ("seed", -1), ("refit", "yes"), ("num_hypotheses", 0), ("num_hypotheses", 2.5)],
+)
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(rmbp_rs.InvalidInputError, match=f"RansacConfig.{field}"):
         rmbp_rs.RansacConfig(**{field: value})

@@ -68,13 +68,7 @@ def test_recall_at_least_open3d_ransac(fragments):
     out.mkdir(parents=True, exist_ok=True)
     (out / "registration_recall_7scenes.json").write_text(json.dumps(report, indent=2))
     print(json.dumps({k: v for k, v in report.items() if k != "per_pair"}))
-    # Regression floor: measured 0.82-0.94 on this machine (benches/RESULTS.md).
-    assert report["recall_rmbp"] >= 0.75, report
-    if report["recall_rmbp"] < report["recall_open3d_ransac_1M"]:
-        # Issue 3's acceptance point, NOT met yet (the issue stays open): Open3D scores each
-        # hypothesis by the fitness of all keypoints, which rescues pairs with 2-6% true matches
-        # that a consensus over putative matches does not. Reported, not hidden.
-        pytest.xfail(
-            f"recall {report['recall_rmbp']:.3f} below Open3D RANSAC 1M {report['recall_open3d_ransac_1M']:.3f} "
-            f"on {report['pairs']} pairs (known, issue 3 open)"
-        )
+    # Issue 3's acceptance point: at least Open3D's recall on the same pairs, same features, same run.
+    assert report["recall_rmbp"] >= report["recall_open3d_ransac_1M"], report
+    # And a floor of our own, so that a weak day for Open3D cannot hide a regression (17/17 here).
+    assert report["recall_rmbp"] >= 0.9, report

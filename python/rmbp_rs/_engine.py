@@ -89,6 +89,10 @@ class RansacResult:
         inlier_rmse: RMS residual of the inliers, in the points' unit.
         converged: `False` when no hypothesis found 3 or more inliers; `T_target_source` is then
             the identity and must not be used.
+        hypotheses: (H, 4, 4) float64, the best distinct hypotheses, refitted, best first
+            (`hypotheses[0]` is `T_target_source`); H <= `RansacConfig.num_hypotheses`, 0 on
+            failure.
+        hypothesis_inliers: (H,) int64, the inlier count of each hypothesis.
     """
 
     T_target_source: NDArray[np.float64] = field(repr=False)
@@ -96,6 +100,8 @@ class RansacResult:
     iterations: int
     fitness: float
     inlier_rmse: float
+    hypotheses: NDArray[np.float64] = field(repr=False, default_factory=lambda: np.zeros((0, 4, 4)))
+    hypothesis_inliers: NDArray[np.int64] = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
 
     @property
     def num_inliers(self) -> int:
@@ -232,7 +238,7 @@ def ransac(
         positive = int(np.count_nonzero(weights > 0))
         if positive < 3:
             raise InvalidInputError(f"sampling_weights: expected at least 3 positive weights (a sample has 3), got {positive}")
-    T_target_source, inliers, iterations, fitness, inlier_rmse = _core.ransac(
+    T_target_source, inliers, iterations, fitness, inlier_rmse, hypotheses, hypothesis_inliers = _core.ransac(
         source,
         target,
         max_correspondence_distance=distance,
@@ -242,6 +248,7 @@ def ransac(
         seed=config.seed,
         refit=config.refit,
         edge_length_ratio=config.edge_length_ratio,
+        num_hypotheses=config.num_hypotheses,
     )
     return RansacResult(
         T_target_source=T_target_source,
@@ -249,4 +256,6 @@ def ransac(
         iterations=iterations,
         fitness=fitness,
         inlier_rmse=inlier_rmse,
+        hypotheses=hypotheses,
+        hypothesis_inliers=hypothesis_inliers,
     )

@@ -152,6 +152,11 @@ class RansacConfig:
         edge_length_ratio: Open3D's edge-length pre-check: a sample is discarded unless, for each
             of its three edges, the shorter of the source and target lengths is at least this
             fraction of the longer. `None` turns it off.
+        num_hypotheses: how many distinct hypotheses to report (`RansacResult.hypotheses`), best
+            first, each refitted. Two are the same when they move no point of the source's
+            bounding sphere apart by more than `max_correspondence_distance`. For callers that
+            verify candidates by another criterion (the pipeline's geometric fitness); more than 1
+            weakens the scoring cut-off, so RANSAC gets slower.
     """
 
     max_iterations: int = 100_000
@@ -159,6 +164,7 @@ class RansacConfig:
     seed: int = 0
     refit: bool = True
     edge_length_ratio: float | None = 0.9
+    num_hypotheses: int = 1
 
     def __post_init__(self) -> None:
         owner = "RansacConfig"
@@ -169,3 +175,4 @@ class RansacConfig:
             raise InvalidInputError(f"RansacConfig.seed: expected an int below 2**64, got {self.seed!r}")
         _check_bool(owner, "refit", self.refit)
         _check_float(owner, "edge_length_ratio", self.edge_length_ratio, low=0.0, high=1.0, low_open=True, optional=True)
+        _check_int(owner, "num_hypotheses", self.num_hypotheses, 1)

@@ -260,25 +260,41 @@ class SolveConfig:
             `registration_fgr_based_on_correspondence`.
         max_correspondence_distance: a match is an inlier when its residual is below this.
             `None`: 1.5 x voxel size.
-        ransac: configuration of RANSAC.
+        ransac: configuration of RANSAC. The default asks for 1,000,000 hypotheses at most (the
+            confidence rule stops far earlier when the kept matches are good) and the 32 best
+            distinct ones, for `verify`.
         fgr_iterations: FGR's iteration count.
         min_inliers: fewer surviving inliers than this and the result says it failed
             (`converged=False`): the 3DMatch protocol counts a registration as positive when more
             than 20 matches survive RANSAC.
-        consensus: which matches RANSAC counts as support. `"putative"` (default): hypotheses are
-            drawn from the kept matches only, but every putative match that agrees with a
-            hypothesis counts for it, so the filter decides where to sample and cannot, by
-            rejecting true matches, make a correct pose look unsupported (on real 7-Scenes pairs
-            with 2-6% true matches RMBP keeps few of them; measured in benches/RESULTS.md).
-            `"kept"`: RANSAC sees the kept matches alone. FGR always uses the kept matches.
+        consensus: which correspondences RANSAC samples from and counts as support.
+            `"nearest"` (default): every source keypoint's nearest target descriptor (the
+            one-directional set Open3D's feature RANSAC uses); samples are drawn with weight 1
+            from the matches the filter kept and `unkept_weight` from the others, support is
+            counted over all of them. `"putative"`: samples from the kept matches only, support
+            over the putative (mutual) matches the filter saw. `"kept"`: RANSAC sees the kept
+            matches alone. FGR always uses the kept matches. Why not `"kept"`: on real 7-Scenes
+            pairs with 2-6% true matches RMBP keeps few true ones, and a filter that rejects
+            true matches must not make a correct pose look unsupported (benches/RESULTS.md).
+        unkept_weight: sampling weight of the correspondences the filter did not keep, with
+            `consensus="nearest"` (kept ones weigh 1); 0 samples from kept matches only.
+        verify: how the final transform is chosen among RANSAC's best distinct hypotheses
+            (`ransac.num_hypotheses`). `"fitness"` (default): the highest fitness of the source
+            keypoints against the target keypoints (fraction with a target keypoint within
+            `max_correspondence_distance`; ties: lower `inlier_rmse`), the criterion by which
+            Open3D's feature RANSAC scores every hypothesis; it measures overlap, which wrong
+            poses rarely fake, where support among 2-6% true matches often favours a wrong pose.
+            `"support"`: the hypothesis with most support (plain RANSAC).
     """
 
     method: Literal["ransac", "fgr"] = "ransac"
     max_correspondence_distance: float | None = None
-    ransac: RansacConfig = RansacConfig()
+    ransac: RansacConfig = RansacConfig(max_iterations=1_000_000, num_hypotheses=32)
     fgr_iterations: int = 64
     min_inliers: int = 20
-    consensus: Literal["putative", "kept"] = "putative"
+    consensus: Literal["nearest", "putative", "kept"] = "nearest"
+    unkept_weight: float = 0.02
+    verify: Literal["fitness", "support"] = "fitness"
 
     def __post_init__(self) -> None:
         _choice("SolveConfig", "method", self.method, ("ransac", "fgr"))
@@ -286,7 +302,12 @@ class SolveConfig:
         _instance("SolveConfig", "ransac", self.ransac, RansacConfig)
         _integer("SolveConfig", "fgr_iterations", self.fgr_iterations, 1)
         _integer("SolveConfig", "min_inliers", self.min_inliers, 3)
-        _choice("SolveConfig", "consensus", self.consensus, ("putative", "kept"))
+        _choice("SolveConfig", "consensus", self.consensus, ("nearest", "putative", "kept"))
+        if isinstance(self.unkept_weight, bool) or not isinstance(self.unkept_weight, (int, float)) or not (
+            0.0 <= float(self.unkept_weight) <= 1.0
+        ):
+            raise _fail("SolveConfig", "unkept_weight", "a number in [0, 1]", self.unkept_weight)
+        _choice("SolveConfig", "verify", self.verify, ("fitness", "support"))
 
 
 @dataclass(frozen=True)
@@ -389,6 +410,11 @@ class SolveResult:
         max_correspondence_distance: the inlier distance used.
         support: when the consensus was counted over more matches than `inliers` covers (see
             `SolveConfig.consensus`), how many agreed; `None` otherwise.
+        hypotheses: (H, 4, 4), RANSAC's best distinct hypotheses, best supported first (empty
+            for FGR).
+        hypothesis_support: (H,) int64, the support of each hypothesis.
+        hypothesis_fitness: (H,) keypoint fitness of each hypothesis when they were verified
+            (`SolveConfig.verify="fitness"`), else `None`.
     """
 
     T_target_source: NDArray[np.float64] = field(repr=False)
@@ -396,6 +422,9 @@ class SolveResult:
     iterations: int
     max_correspondence_distance: float
     support: int | None = None
+    hypotheses: NDArray[np.float64] = field(repr=False, default_factory=lambda: np.zeros((0, 4, 4)))
+    hypothesis_support: NDArray[np.int64] = field(repr=False, default_factory=lambda: np.zeros(0, dtype=np.int64))
+    hypothesis_fitness: NDArray[np.float64] | None = field(repr=False, default=None)
 
     @property
     def num_inliers(self) -> int:
@@ -426,8 +455,9 @@ class RegistrationResult:
             stage's `max_correspondence_distance` under `T_target_source` (Open3D's
             `evaluate_registration`, or ICP's own when refined): the overlap.
         inlier_rmse: RMS distance of those point pairs.
-        num_inliers: matches that agree with the transform: putative ones under
-            `SolveConfig.consensus="putative"` (the default with RANSAC), else kept ones.
+        num_inliers: matches that agree with the transform, among the set RANSAC counted support
+            over (`SolveConfig.consensus`: every source keypoint's nearest target descriptor by
+            default, the putative or the kept matches otherwise).
         keypoints_source: (Ks, 3) source keypoints (source frame).
         keypoints_target: (Kt, 3) target keypoints (target frame).
         putative_matches: (M, 2) int64 `[source keypoint, target keypoint]`, all putative matches.
@@ -768,6 +798,8 @@ def solve(
             inliers=np.asarray(found.inliers, dtype=bool),
             iterations=found.iterations,
             max_correspondence_distance=max_correspondence_distance,
+            hypotheses=np.asarray(found.hypotheses, dtype=np.float64),
+            hypothesis_support=np.asarray(found.hypothesis_inliers, dtype=np.int64),
         )
     source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_source, dtype=np.float64)))
     target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points_target, dtype=np.float64)))
@@ -786,6 +818,46 @@ def solve(
         iterations=config.fgr_iterations,
         max_correspondence_distance=max_correspondence_distance,
     )
+
+
+def keypoint_fitness(
+    keypoints_source: NDArray[np.float64],
+    keypoints_target: NDArray[np.float64],
+    hypotheses: NDArray[np.float64],
+    *,
+    max_correspondence_distance: float,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(fitness, inlier_rmse) of each (4, 4) hypothesis: the fraction of source keypoints with a
+    target keypoint within `max_correspondence_distance` once moved, and their RMS distance
+    (Open3D's `evaluate_registration` on the keypoint clouds, the score Open3D's feature RANSAC
+    gives every hypothesis). One nearest-neighbour index over the target serves all hypotheses."""
+    import open3d.core as o3c
+
+    source = np.asarray(keypoints_source, dtype=np.float64)
+    index = o3c.nns.NearestNeighborSearch(o3c.Tensor(np.ascontiguousarray(keypoints_target, dtype=np.float64)))
+    index.knn_index()
+    fitness = np.zeros(len(hypotheses))
+    rmse = np.zeros(len(hypotheses))
+    limit = max_correspondence_distance**2
+    for h, T in enumerate(np.asarray(hypotheses, dtype=np.float64)):
+        moved = np.ascontiguousarray(source @ T[:3, :3].T + T[:3, 3])
+        _, squared = index.knn_search(o3c.Tensor(moved), 1)
+        d2 = squared.numpy().reshape(-1)
+        close = d2 < limit
+        fitness[h] = np.count_nonzero(close) / max(len(source), 1)
+        rmse[h] = float(np.sqrt(d2[close].mean())) if close.any() else 0.0
+    return fitness, rmse
+
+
+def _rows_in(pool: NDArray[np.int64], pairs: NDArray[np.int64], num_source: int) -> NDArray[np.int64]:
+    """Row of each of `pairs` in `pool` (both (., 2) [source, target]; `pool` holds at most one
+    row per source keypoint), or -1 where `pool` lacks it."""
+    row_of = np.full(num_source, -1, dtype=np.int64)
+    row_of[pool[:, 0]] = np.arange(len(pool))
+    rows = row_of[pairs[:, 0]]
+    found = rows >= 0
+    rows[found & (pool[np.maximum(rows, 0), 1] != pairs[:, 1])] = -1
+    return rows
 
 
 def _normals(cloud: Any, radius: float) -> Any:
@@ -916,9 +988,13 @@ def register(
                         f"desc_{side}: expected {len(keys)} rows like keypoints_{side}, got shape {desc.shape}"
                     )
 
-    # 4. Putative matches: nearest neighbours in descriptor space.
+    # 4. Putative matches: nearest neighbours in descriptor space (and, for the solver's
+    # consensus, every source keypoint's nearest target, see SolveConfig.consensus).
+    solve_config = config.solve
+    on_nearest = solve_config.method == "ransac" and solve_config.consensus == "nearest"
     with _timed(timings, "match"):
         matches = match(desc_source, desc_target, config.match, mutual=config.mutual)
+        nearest = match(desc_source, desc_target, config.match, mutual=False) if on_nearest and config.mutual else matches
 
     parameters: dict[str, Any] = {
         "voxel_size": voxel,
@@ -956,15 +1032,18 @@ def register(
     with _timed(timings, "filter"):
         filtered = filter_matches(keypoints_source, keypoints_target, matches, config.filter)
     kept_pairs = matches.pairs[filtered.kept]
-    # With putative consensus a few kept matches suffice to sample from (support is counted over
-    # all putative matches); otherwise the kept ones must reach min_inliers on their own.
-    on_putative = config.solve.method == "ransac" and config.solve.consensus == "putative"
-    needed = 3 if on_putative else min_inliers
+    # With a wider consensus set a few kept matches (or none, when the others are sampled too)
+    # suffice; otherwise the kept ones must reach min_inliers on their own.
+    on_putative = solve_config.method == "ransac" and solve_config.consensus == "putative"
+    if on_nearest:
+        needed = 3 if solve_config.unkept_weight == 0 else 0
+    else:
+        needed = 3 if on_putative else min_inliers
     if len(kept_pairs) < needed:
         timings["total"] = time.perf_counter() - start
         return _failed(
             f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than "
-            + (f"the {needed} a RANSAC sample needs" if on_putative else f"min_inliers = {min_inliers}"),
+            + (f"the {needed} a RANSAC sample needs" if needed == 3 else f"min_inliers = {min_inliers}"),
             prior=filtered.prior,
             belief=filtered.belief,
             kept=filtered.kept,
@@ -973,44 +1052,72 @@ def register(
         )
 
     # 6. Solve: a rigid transform from the kept matches.
+    distance = config.solve_distance
     with _timed(timings, "solve"):
         weights = None
         if config.filter.sampling_weights and filtered.belief is not None:
             weights = filtered.belief[filtered.kept]
-        if on_putative:
-            # Samples from the kept matches only (zero weight elsewhere), support from all.
-            sample_weights = np.zeros(len(matches.pairs))
-            sample_weights[filtered.kept] = 1.0 if weights is None else np.maximum(weights, 1e-12)
-            every = solve(
-                keypoints_source[matches.pairs[:, 0]],
-                keypoints_target[matches.pairs[:, 1]],
-                config.solve,
-                max_correspondence_distance=config.solve_distance,
-                sampling_weights=sample_weights,
-            )
+        if on_nearest or on_putative:
+            # Samples mostly (or only) from the kept matches, support from the wider set.
+            pool = nearest.pairs if on_nearest else matches.pairs
+            sample_weights = np.full(len(pool), solve_config.unkept_weight if on_nearest else 0.0)
+            rows = _rows_in(pool, kept_pairs, len(keypoints_source))
+            kept_weight = np.ones(len(kept_pairs)) if weights is None else np.maximum(weights, 1e-12)
+            sample_weights[rows[rows >= 0]] = kept_weight[rows >= 0]
+            pool_source = keypoints_source[pool[:, 0]]
+            pool_target = keypoints_target[pool[:, 1]]
+            every = solve(pool_source, pool_target, solve_config, max_correspondence_distance=distance, sampling_weights=sample_weights)
+            T_chosen, hypothesis_fitness = every.T_target_source, None
+            if solve_config.verify == "fitness" and len(every.hypotheses) > 1:
+                hypothesis_fitness, hypothesis_rmse = keypoint_fitness(
+                    keypoints_source, keypoints_target, every.hypotheses, max_correspondence_distance=distance
+                )
+                # Among the hypotheses with enough support to count as a registration (all, if
+                # none has): highest fitness, then lowest rmse, then best supported.
+                eligible = every.hypothesis_support >= min_inliers
+                if not eligible.any():
+                    eligible[:] = True
+                score = np.where(eligible, hypothesis_fitness, -1.0)
+                order = np.lexsort((np.arange(len(every.hypotheses)), hypothesis_rmse, -score))
+                T_chosen = every.hypotheses[order[0]]
+                parameters["chosen_hypothesis"] = int(order[0])
+                parameters["chosen_keypoint_fitness"] = float(hypothesis_fitness[order[0]])
+            residual_pool = np.linalg.norm(pool_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - pool_target, axis=1)
+            kept_source = keypoints_source[kept_pairs[:, 0]]
+            kept_target = keypoints_target[kept_pairs[:, 1]]
+            residual_kept = np.linalg.norm(kept_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - kept_target, axis=1)
             solved = SolveResult(
-                T_target_source=every.T_target_source,
-                inliers=every.inliers[filtered.kept],
+                T_target_source=T_chosen,
+                inliers=residual_kept < distance,
                 iterations=every.iterations,
-                max_correspondence_distance=every.max_correspondence_distance,
-                support=every.num_inliers,
+                max_correspondence_distance=distance,
+                support=int(np.count_nonzero(residual_pool < distance)) if len(every.hypotheses) else 0,
+                hypotheses=every.hypotheses,
+                hypothesis_support=every.hypothesis_support,
+                hypothesis_fitness=hypothesis_fitness,
             )
+            parameters["num_consensus_candidates"] = len(pool)
+            parameters["num_hypotheses"] = len(every.hypotheses)
         else:
             solved = solve(
                 keypoints_source[kept_pairs[:, 0]],
                 keypoints_target[kept_pairs[:, 1]],
-                config.solve,
-                max_correspondence_distance=config.solve_distance,
+                solve_config,
+                max_correspondence_distance=distance,
                 sampling_weights=weights,
             )
         T_target_source = solved.T_target_source
-        fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, config.solve_distance)
+        fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, distance)
     converged = solved.num_inliers >= min_inliers
     reason = None
     if not converged:
+        pool_size, pool_name = (
+            (len(nearest), "nearest-descriptor")
+            if on_nearest
+            else ((len(matches), "putative") if on_putative else (len(kept_pairs), "kept"))
+        )
         reason = (
-            f"{solved.num_inliers} of {len(matches) if on_putative else len(kept_pairs)} "
-            f"{'putative' if on_putative else 'kept'} matches agree with the best transform "
+            f"{solved.num_inliers} of {pool_size} {pool_name} matches agree with the best transform "
             f"(within {config.solve_distance:g}), fewer than min_inliers = {min_inliers}"
         )
 

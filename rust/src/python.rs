@@ -8,8 +8,8 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use numpy::ndarray::{Array2, ArrayView2};
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::ndarray::{Array2, Array3, ArrayView2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::create_exception;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
@@ -210,10 +210,10 @@ fn py_rmbp<'py>(
 }
 
 /// RANSAC for `T_target_source`. Returns `(T_target_source (4, 4), inliers, iterations, fitness,
-/// inlier_rmse)`.
+/// inlier_rmse, hypotheses (H, 4, 4), hypothesis_inliers (H,))`.
 #[pyfunction]
 #[pyo3(name = "ransac", signature = (points_source, points_target, *, max_correspondence_distance, sampling_weights,
-    max_iterations, confidence, seed, refit, edge_length_ratio))]
+    max_iterations, confidence, seed, refit, edge_length_ratio, num_hypotheses))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn py_ransac<'py>(
     py: Python<'py>,
@@ -226,11 +226,20 @@ fn py_ransac<'py>(
     seed: u64,
     refit: bool,
     edge_length_ratio: Option<f64>,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<bool>>, usize, f64, f64)> {
+    num_hypotheses: usize,
+) -> PyResult<(
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<bool>>,
+    usize,
+    f64,
+    f64,
+    Bound<'py, PyArray3<f64>>,
+    Bound<'py, PyArray1<i64>>,
+)> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let weights: Option<Vec<f64>> = sampling_weights.map(|w| w.as_array().iter().copied().collect());
-    let config = RansacConfig { max_iterations, confidence, seed, refit, edge_length_ratio };
+    let config = RansacConfig { max_iterations, confidence, seed, refit, edge_length_ratio, num_hypotheses };
     let result = call_engine(py, move || {
         ransac::ransac(&source, &target, max_correspondence_distance, weights.as_deref(), &config)
     })?;
@@ -238,7 +247,21 @@ fn py_ransac<'py>(
     let transform = Array2::from_shape_vec((4, 4), flat)
         .map_err(|e| EngineFailure::new_err(format!("internal error: {e}")))?
         .into_pyarray(py);
-    Ok((transform, result.inliers.into_pyarray(py), result.iterations, result.fitness, result.inlier_rmse))
+    let count = result.hypotheses.len();
+    let flat: Vec<f64> = result.hypotheses.iter().flat_map(|(m, _)| m.iter().flatten().copied()).collect();
+    let hypotheses = Array3::from_shape_vec((count, 4, 4), flat)
+        .map_err(|e| EngineFailure::new_err(format!("internal error: {e}")))?
+        .into_pyarray(py);
+    let support: Vec<i64> = result.hypotheses.iter().map(|&(_, c)| c as i64).collect();
+    Ok((
+        transform,
+        result.inliers.into_pyarray(py),
+        result.iterations,
+        result.fitness,
+        result.inlier_rmse,
+        hypotheses,
+        support.into_pyarray(py),
+    ))
 }
 
 /// Number of threads of the pool the engine runs on.

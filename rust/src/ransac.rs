@@ -40,11 +40,21 @@ pub struct RansacConfig {
     /// counts as an iteration). A rigid motion keeps lengths, so this only drops samples that hold
     /// an outlier. In (0, 1]; `None` turns the check off. Default `Some(0.9)` (Open3D's usual value).
     pub edge_length_ratio: Option<f64>,
+    /// How many distinct hypotheses to report ([`RansacResult::hypotheses`]), best first, each
+    /// refitted like the winner. Two hypotheses are the same when they move no point of the
+    /// (centred) source cloud's bounding sphere apart by more than `max_correspondence_distance`
+    /// (bounded by `|R1 - R2|_F * radius + |t1 - t2|`); only the one with more inliers is kept. A
+    /// caller that verifies the candidates by another criterion (the pipeline's geometric fitness)
+    /// asks for several: at 2-6% true matches the most supported hypothesis is often wrong while
+    /// the right one is among the next few. Default 1 (only the winner; scoring then prunes
+    /// hardest). Larger values weaken the early cut-off of scoring (a hypothesis must beat the
+    /// H-th best, not the best), so RANSAC gets slower.
+    pub num_hypotheses: usize,
 }
 
 impl Default for RansacConfig {
     fn default() -> Self {
-        RansacConfig { max_iterations: 100_000, confidence: 0.999, seed: 0, refit: true, edge_length_ratio: Some(0.9) }
+        RansacConfig { max_iterations: 100_000, confidence: 0.999, seed: 0, refit: true, edge_length_ratio: Some(0.9), num_hypotheses: 1 }
     }
 }
 
@@ -66,6 +76,10 @@ pub struct RansacResult {
     pub fitness: f64,
     /// RMS residual of the inliers (0 when there are none).
     pub inlier_rmse: f64,
+    /// The best distinct hypotheses (at most `num_hypotheses`), best first, refitted, as
+    /// (row-major `T_target_source`, inlier count). The first is `t_target_source`. Empty on
+    /// failure.
+    pub hypotheses: Vec<([[f64; 4]; 4], usize)>,
 }
 
 /// Hypotheses evaluated between two tests of the stopping rule. Fixed (not derived from the thread
@@ -105,51 +119,122 @@ pub fn ransac(
     let edge_ratio2 = config.edge_length_ratio.map(|r| r * r);
     let isa = Isa::detect();
 
-    // Step 2: hypotheses in batches; the best so far bounds the next batch's scoring.
-    let mut best = Candidate::NONE;
+    // Step 2: hypotheses in batches; the H-th best so far bounds the next batch's scoring.
+    let wanted = config.num_hypotheses.max(1);
+    let radius = source.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).fold(0.0, f64::max);
+    let same = |a: &Candidate, b: &Candidate| {
+        (a.rotation - b.rotation).norm() * radius + (a.translation - b.translation).norm() <= max_correspondence_distance
+    };
+    let mut top: Vec<Candidate> = Vec::new();
     let mut drawn = 0usize;
     while drawn < config.max_iterations {
         let end = (drawn + BATCH).min(config.max_iterations);
-        // A hypothesis of this batch must beat `bound` strictly to win (earlier indices win ties).
-        let bound = best.count.max(2);
-        let batch_best = (drawn..end)
-            .into_par_iter()
-            .with_min_len(8)
-            .map(|h| {
-                let sample = sampler.draw(&mut SplitMix64::for_hypothesis(config.seed, h as u64));
-                evaluate(h, sample, &source, &target, &soa, threshold2 as f32, edge_ratio2, bound, isa)
-            })
-            .reduce(|| Candidate::NONE, Candidate::better);
-        if batch_best.count > best.count {
-            best = batch_best;
+        // A hypothesis of this batch must beat `bound` strictly to enter (earlier indices win ties).
+        let bound = if top.len() < wanted { 2 } else { top[wanted - 1].count.max(2) };
+        if wanted == 1 {
+            let batch_best = (drawn..end)
+                .into_par_iter()
+                .with_min_len(8)
+                .map(|h| {
+                    let sample = sampler.draw(&mut SplitMix64::for_hypothesis(config.seed, h as u64));
+                    evaluate(h, sample, &source, &target, &soa, threshold2 as f32, edge_ratio2, bound, isa)
+                })
+                .reduce(|| Candidate::NONE, Candidate::better);
+            if batch_best.count > top.first().map_or(0, |c| c.count) {
+                top = vec![batch_best];
+            }
+        } else {
+            // Every hypothesis of the batch that beats the bound, in index order (deterministic for
+            // any thread count), merged greedily: best first, dropping any the same as a kept one.
+            let entered: Vec<Candidate> = (drawn..end)
+                .into_par_iter()
+                .with_min_len(8)
+                .map(|h| {
+                    let sample = sampler.draw(&mut SplitMix64::for_hypothesis(config.seed, h as u64));
+                    evaluate(h, sample, &source, &target, &soa, threshold2 as f32, edge_ratio2, bound, isa)
+                })
+                .filter(|c| c.count > 0)
+                .collect();
+            if !entered.is_empty() {
+                let mut all = std::mem::take(&mut top);
+                all.extend(entered);
+                all.sort_by(|a, b| b.count.cmp(&a.count).then(a.index.cmp(&b.index)));
+                for c in all {
+                    if top.len() == wanted {
+                        break;
+                    }
+                    if !top.iter().any(|k| same(k, &c)) {
+                        top.push(c);
+                    }
+                }
+            }
         }
         drawn = end;
-        if best.count >= 3 && enough_iterations(best.count as f64 / n as f64, config.confidence, drawn) {
+        let best_count = top.first().map_or(0, |c| c.count);
+        if best_count >= 3 && enough_iterations(best_count as f64 / n as f64, config.confidence, drawn) {
             break;
         }
     }
 
-    // Step 3: exact (f64) inliers of the winner, then least-squares refit until stable.
+    // Step 3: exact (f64) inliers of each kept hypothesis, then least-squares refit until stable.
     let failure = || RansacResult {
         t_target_source: identity4(),
         inliers: vec![false; n],
         iterations: drawn,
         fitness: 0.0,
         inlier_rmse: 0.0,
+        hypotheses: Vec::new(),
     };
-    if best.count < 3 {
+    let c_s = Vector3::from(centroid_source);
+    let c_t = Vector3::from(centroid_target);
+    let mut refitted: Vec<(Matrix3<f64>, Vector3<f64>, Vec<bool>)> = top
+        .iter()
+        .filter(|c| c.count >= 3)
+        .filter_map(|c| refine(c, &source, &target, threshold2, config.refit))
+        .collect();
+    // Refits can reorder the hypotheses: best first again (stable, so ties keep RANSAC's order).
+    refitted.sort_by_key(|h| std::cmp::Reverse(count_true(&h.2)));
+    let Some((rotation, translation, inliers)) = refitted.first().cloned() else {
         return Ok(failure());
-    }
-    let (mut rotation, mut translation) = (best.rotation, best.translation);
-    let mut inliers = inlier_mask(&rotation, &translation, &source, &target, threshold2);
-    if config.refit {
+    };
+    let num_inliers = count_true(&inliers);
+    let sum_squares: f64 = (0..n)
+        .filter(|&i| inliers[i])
+        .map(|i| residual2(&rotation, &translation, &source[i], &target[i]))
+        .sum();
+    // Back to the input frames: q = R (p - c_s) + t + c_t.
+    let world = |r: &Matrix3<f64>, t: &Vector3<f64>| to_matrix4(r, &(t + c_t - r * c_s));
+    let hypotheses = refitted.iter().map(|(r, t, mask)| (world(r, t), count_true(mask))).collect();
+
+    Ok(RansacResult {
+        t_target_source: world(&rotation, &translation),
+        inliers,
+        iterations: drawn,
+        fitness: num_inliers as f64 / n as f64,
+        inlier_rmse: (sum_squares / num_inliers as f64).sqrt(),
+        hypotheses,
+    })
+}
+
+/// A hypothesis's exact (f64) inliers, then (with `refit`) least squares on them until the inlier
+/// set is stable; `None` when fewer than 3 inliers remain.
+fn refine(
+    c: &Candidate,
+    source: &[Point3],
+    target: &[Point3],
+    threshold2: f64,
+    refit: bool,
+) -> Option<(Matrix3<f64>, Vector3<f64>, Vec<bool>)> {
+    let (mut rotation, mut translation) = (c.rotation, c.translation);
+    let mut inliers = inlier_mask(&rotation, &translation, source, target, threshold2);
+    if refit {
         for _ in 0..MAX_REFIT_ROUNDS {
             let Some((r, t)) = fit_rigid(
                 inliers.iter().enumerate().filter(|(_, &keep)| keep).map(|(i, _)| (source[i], target[i], 1.0)),
             ) else {
                 break;
             };
-            let refit_inliers = inlier_mask(&r, &t, &source, &target, threshold2);
+            let refit_inliers = inlier_mask(&r, &t, source, target, threshold2);
             if count_true(&refit_inliers) < 3 {
                 break;
             }
@@ -160,26 +245,7 @@ pub fn ransac(
             }
         }
     }
-    let num_inliers = count_true(&inliers);
-    if num_inliers < 3 {
-        return Ok(failure());
-    }
-    let sum_squares: f64 = (0..n)
-        .filter(|&i| inliers[i])
-        .map(|i| residual2(&rotation, &translation, &source[i], &target[i]))
-        .sum();
-
-    // Step 4: back to the input frames: q = R (p - c_s) + t + c_t.
-    let c_s = Vector3::from(centroid_source);
-    let c_t = Vector3::from(centroid_target);
-    let translation_world = translation + c_t - rotation * c_s;
-    Ok(RansacResult {
-        t_target_source: to_matrix4(&rotation, &translation_world),
-        inliers,
-        iterations: drawn,
-        fitness: num_inliers as f64 / n as f64,
-        inlier_rmse: (sum_squares / num_inliers as f64).sqrt(),
-    })
+    (count_true(&inliers) >= 3).then_some((rotation, translation, inliers))
 }
 
 /// Least-squares rigid transform (Kabsch/Umeyama, no scale) with `T p_i ≈ q_i`, minimising
@@ -244,6 +310,9 @@ fn validate(
         if !(r > 0.0 && r <= 1.0) {
             return Err(out_of_range("edge_length_ratio", r, "a number in (0, 1], or None"));
         }
+    }
+    if config.num_hypotheses == 0 {
+        return Err(out_of_range("num_hypotheses", 0, "an integer >= 1"));
     }
     Ok(())
 }
@@ -948,6 +1017,46 @@ mod tests {
     }
 
     #[test]
+    fn reports_distinct_hypotheses_with_a_weaker_true_motion_among_them() {
+        // 60 matches of a decoy motion, 40 of the true one, 900 outliers: the decoy wins on
+        // support, the truth must still be among the reported hypotheses.
+        let truth = transform(&rotation([0.2, 1.0, 0.1], 40.0), &Vector3::new(0.3, -0.2, 0.5));
+        let decoy = transform(&rotation([1.0, -0.3, 0.4], 75.0), &Vector3::new(-0.6, 0.4, 0.1));
+        let mut p = problem(100, 900, 0.003, truth, 21);
+        let inlier_rows: Vec<usize> = (0..p.source.len()).filter(|&i| p.is_inlier[i]).collect();
+        for &i in &inlier_rows[..60] {
+            p.target[i] = apply(&decoy, &p.source[i]);
+        }
+        let single = ransac(&p.source, &p.target, 0.02, None, &RansacConfig { confidence: 1.0, ..config(200_000) }).unwrap();
+        assert_eq!(single.hypotheses.len(), 1);
+        assert_eq!(single.hypotheses[0], (single.t_target_source, single.inliers.iter().filter(|&&b| b).count()));
+        let (dr, dt) = errors(&single.t_target_source, &decoy);
+        assert!(dr < 1.0 && dt < 0.02, "the decoy should win on support: {dr} deg, {dt} m");
+
+        let cfg = RansacConfig { confidence: 1.0, num_hypotheses: 8, ..config(200_000) };
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap().install(|| ransac(&p.source, &p.target, 0.02, None, &cfg).unwrap())
+        };
+        let many = run(1);
+        assert_eq!(many, run(3), "thread count changed the hypotheses");
+        assert!(many.hypotheses.len() >= 2 && many.hypotheses.len() <= 8);
+        assert_eq!(many.hypotheses[0].0, many.t_target_source);
+        assert!(many.hypotheses.windows(2).all(|w| w[0].1 >= w[1].1), "not best first");
+        // Distinct: no two hypotheses map the source's centroid within the threshold with the
+        // same rotation.
+        for (a, (ma, _)) in many.hypotheses.iter().enumerate() {
+            for (mb, _) in &many.hypotheses[a + 1..] {
+                assert!(ma != mb);
+            }
+        }
+        let found = many.hypotheses.iter().any(|(m, count)| {
+            let (dr, dt) = errors(m, &truth);
+            dr < 1.0 && dt < 0.02 && *count >= 38
+        });
+        assert!(found, "the true motion is missing: {:?}", many.hypotheses.iter().map(|h| h.1).collect::<Vec<_>>());
+    }
+
+    #[test]
     fn early_stop_at_high_inlier_ratio() {
         let truth = transform(&rotation([0.0, 1.0, 0.0], 20.0), &Vector3::new(1.0, 0.0, 0.0));
         let p = problem(900, 100, 0.005, truth, 4);
@@ -986,6 +1095,8 @@ mod tests {
         assert!(e.to_string().contains("at least 3 correspondences"), "{e}");
         let e = arg(ransac(s, &t[..9], 0.1, None, &cfg));
         assert!(matches!(e, EngineError::Shape { name: "points_target", .. }), "{e}");
+        let e = arg(ransac(s, t, 0.1, None, &RansacConfig { num_hypotheses: 0, ..cfg }));
+        assert!(matches!(e, EngineError::OutOfRange { name: "num_hypotheses", .. }), "{e}");
 
         let mut bad = p.target.clone();
         bad[4][1] = f64::NAN;
