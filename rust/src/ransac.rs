@@ -192,8 +192,19 @@ pub fn ransac(
         .filter(|c| c.count >= 3)
         .filter_map(|c| refine(c, &source, &target, threshold2, config.refit))
         .collect();
-    // Refits can reorder the hypotheses: best first again (stable, so ties keep RANSAC's order).
+    // Refits can reorder the hypotheses (best first again; stable, so ties keep RANSAC's order)
+    // and can pull two of them onto the same pose: keep the first of such.
     refitted.sort_by_key(|h| std::cmp::Reverse(count_true(&h.2)));
+    let mut distinct: Vec<(Matrix3<f64>, Vector3<f64>, Vec<bool>)> = Vec::with_capacity(refitted.len());
+    for h in refitted {
+        let moved_apart = |k: &(Matrix3<f64>, Vector3<f64>, Vec<bool>)| {
+            (k.0 - h.0).norm() * radius + (k.1 - h.1).norm() > max_correspondence_distance
+        };
+        if distinct.iter().all(moved_apart) {
+            distinct.push(h);
+        }
+    }
+    let refitted = distinct;
     let Some((rotation, translation, inliers)) = refitted.first().cloned() else {
         return Ok(failure());
     };
@@ -1042,11 +1053,11 @@ mod tests {
         assert!(many.hypotheses.len() >= 2 && many.hypotheses.len() <= 8);
         assert_eq!(many.hypotheses[0].0, many.t_target_source);
         assert!(many.hypotheses.windows(2).all(|w| w[0].1 >= w[1].1), "not best first");
-        // Distinct: no two hypotheses map the source's centroid within the threshold with the
-        // same rotation.
+        // Distinct, after the refit too: rotations or translations differ clearly.
         for (a, (ma, _)) in many.hypotheses.iter().enumerate() {
             for (mb, _) in &many.hypotheses[a + 1..] {
-                assert!(ma != mb);
+                let (dr, dt) = errors(ma, mb);
+                assert!(dr > 0.05 || dt > 0.005, "two hypotheses are the same pose: {dr} deg, {dt} m");
             }
         }
         let found = many.hypotheses.iter().any(|(m, count)| {
