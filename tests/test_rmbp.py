@@ -81,12 +81,9 @@ def test_duplicate_points_keep_precision():
     assert quality.inlier_precision >= 0.95, quality
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known weakness (issue 2 note): 60 copies of one source point cut recall from 0.77 to 0.48 "
-    "on this scene, while 60 distinct outliers leave it at 0.79",
-)
 def test_duplicate_points_do_not_cost_recall():
+    # Without the per-site cap on incompatible edges (rust/src/graph.rs) recall fell from 0.77 to
+    # 0.45 here: the copies' cliques set lambda for the whole graph.
     matches, source, target, is_inlier = duplicated_source_matches()
     plain = match_quality(rmbp_rs.rmbp(matches.points_source, matches.points_target).inliers, matches.is_inlier)
     duplicated = match_quality(rmbp_rs.rmbp(source, target).inliers, is_inlier)

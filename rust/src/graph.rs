@@ -25,7 +25,14 @@
 //! Consequences for repeated points: two matches sharing a source point are close in the source
 //! cloud; they are compatible when their targets are near each other (rank < k), incompatible when
 //! the targets are far apart (rank > l), and unrelated in between. A point repeated many times is
-//! one site, so it occupies one slot of its neighbours' k-NN lists.
+//! one site, so it occupies one slot of its neighbours' k-NN lists. And a node gets at most
+//! [`MAX_INCOMPATIBLE_PER_SITE`] incompatible edges to the matches at any one site of the cloud
+//! where the pair is close: m copies of a point matched to m scattered targets are mutually
+//! exclusive, and they all contradict a neighbour the same way, which one or two edges say as well
+//! as m. Without the cap those copies and their neighbours take the graph's largest degrees, and
+//! λ from Simon's condition (`exp(2 / max degree)`) is set by the largest degree, so every other
+//! match's evidence weakens. Measured (`tests/test_rmbp.py`, 60 copies of one source point among
+//! 1,200 matches at ratio 1/8): inlier recall 0.45 without the cap, 0.77 with no copies at all.
 //!
 //! **Caps.** Each node ranks its candidate edges, compatible ones by `|p_i - p_j|^2 + |q_i - q_j|^2`,
 //! incompatible ones by the squared distance in the cloud where the pair is close (ties by the other
@@ -42,6 +49,9 @@
 use crate::neighbors::{dist2, neighborhoods, FarMethod, FarThresholds, KnnLists, Sites};
 use crate::Point3;
 use rayon::prelude::*;
+
+/// Most incompatible edges from one node to the matches at one site (see the module doc).
+pub const MAX_INCOMPATIBLE_PER_SITE: usize = 2;
 
 /// Parameters of [`build_graph`], already resolved (no `None`s).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -222,9 +232,10 @@ const T_IJ: u64 = 4;
 const T_JI: u64 = 8;
 
 /// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
-/// selection key; `None` unrelated.
+/// selection key and (incompatible) `j`'s site in the cloud where the pair is close (target sites
+/// tagged with bit 32); `None` unrelated.
 #[inline]
-fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize, tags: u64) -> Option<(bool, f64)> {
+fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize, tags: u64) -> Option<(bool, f64, u64)> {
     let (s_ij, s_ji, t_ij, t_ji) = (tags & S_IJ != 0, tags & S_JI != 0, tags & T_IJ != 0, tags & T_JI != 0);
     let ds = dist2(&s.points[i], &s.points[j]);
     let dt = dist2(&t.points[i], &t.points[j]);
@@ -236,11 +247,11 @@ fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: u
     };
     let compat = compat && rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
     if compat {
-        Some((true, ds + dt))
+        Some((true, ds + dt, 0))
     } else if close_s && t.far(i, j, dt) {
-        Some((false, ds))
+        Some((false, ds, s.sites.site_of[j] as u64))
     } else if close_t && s.far(i, j, ds) {
-        Some((false, dt))
+        Some((false, dt, (1 << 32) | t.sites.site_of[j] as u64))
     } else {
         None
     }
@@ -266,12 +277,13 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
         cand: Vec<u64>,
         comp: Vec<(f64, u32)>,
         inc: Vec<(f64, u32)>,
+        inc_sited: Vec<(u64, f64, u32)>,
     }
     let selections: Vec<Vec<u64>> = (0..n)
         .into_par_iter()
         .with_min_len(256)
         .map_init(
-            || Scratch { cand: Vec::new(), comp: Vec::new(), inc: Vec::new() },
+            || Scratch { cand: Vec::new(), comp: Vec::new(), inc: Vec::new(), inc_sited: Vec::new() },
             |scr, i| {
                 scr.cand.clear();
                 s.candidates(i, S_IJ, S_JI, &mut scr.cand);
@@ -279,6 +291,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                 scr.cand.sort_unstable();
                 scr.comp.clear();
                 scr.inc.clear();
+                scr.inc_sited.clear();
                 let mut c = 0;
                 while c < scr.cand.len() {
                     // Merge the tags of all entries for the same j.
@@ -292,8 +305,8 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                         continue;
                     }
                     match relation(&s, &t, params.mutual, params.rigid, i, j as usize, tags) {
-                        Some((true, key)) => scr.comp.push((key, j)),
-                        Some((false, key)) => scr.inc.push((key, j)),
+                        Some((true, key, _)) => scr.comp.push((key, j)),
+                        Some((false, key, site)) => scr.inc_sited.push((site, key, j)),
                         None => {}
                     }
                 }
@@ -306,6 +319,15 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                         v.truncate(cap);
                     }
                 };
+                // At most MAX_INCOMPATIBLE_PER_SITE per site (nearest, then lowest index).
+                scr.inc_sited.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+                let mut run = 0;
+                for (c, &(site, key, j)) in scr.inc_sited.iter().enumerate() {
+                    run = if c > 0 && scr.inc_sited[c - 1].0 == site { run + 1 } else { 0 };
+                    if run < MAX_INCOMPATIBLE_PER_SITE {
+                        scr.inc.push((key, j));
+                    }
+                }
                 keep(&mut scr.comp, params.max_compatible);
                 keep(&mut scr.inc, params.max_incompatible);
                 let mut sel: Vec<u64> = scr
@@ -399,6 +421,8 @@ mod tests {
         };
         let mut comp: Vec<Vec<(f64, u32)>> = vec![Vec::new(); n];
         let mut inc: Vec<Vec<(f64, u32)>> = vec![Vec::new(); n];
+        // Incompatible candidates by the site of j in the cloud where the pair is close.
+        let mut inc_sited: Vec<std::collections::BTreeMap<(bool, u32), Vec<(f64, u32)>>> = vec![Default::default(); n];
         for i in 0..n {
             for j in 0..n {
                 if i == j {
@@ -416,15 +440,19 @@ mod tests {
                 if c {
                     comp[i].push((ds + dt, j as u32));
                 } else if cs && far(&to, &rt, i, j) {
-                    inc[i].push((ds, j as u32));
+                    inc_sited[i].entry((false, so[j])).or_default().push((ds, j as u32));
                 } else if ct && far(&so, &rs, i, j) {
-                    inc[i].push((dt, j as u32));
+                    inc_sited[i].entry((true, to[j])).or_default().push((dt, j as u32));
                 }
             }
         }
         let mut sel: Vec<Vec<(u32, bool)>> = vec![Vec::new(); n];
         for i in 0..n {
             comp[i].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            for group in inc_sited[i].values_mut() {
+                group.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                inc[i].extend(group.iter().take(MAX_INCOMPATIBLE_PER_SITE));
+            }
             inc[i].sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
             sel[i].extend(comp[i].iter().take(p.max_compatible).map(|x| (x.1, true)));
             sel[i].extend(inc[i].iter().take(p.max_incompatible).map(|x| (x.1, false)));
