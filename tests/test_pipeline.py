@@ -283,13 +283,53 @@ def test_keypoint_fitness_is_open3d_evaluate_registration():
         assert rmse[h] == pytest.approx(expected.inlier_rmse, rel=1e-9)
 
 
-def test_default_solve_verifies_several_hypotheses(default_result):
+def test_default_solve_counts_support_over_nearest_matches(default_result):
     parameters = default_result.parameters
-    assert parameters["num_hypotheses"] > 1
-    assert 0 <= parameters["chosen_hypothesis"] < parameters["num_hypotheses"]
     # Every source keypoint's nearest target is a candidate, more than the mutual matches.
     assert parameters["num_consensus_candidates"] == len(default_result.keypoints_source) > default_result.num_putative
+    # On an easy pair the best hypotheses are variants of one pose, which the refit merges.
+    assert 1 <= parameters["num_hypotheses"] <= default_result.config.solve.ransac.num_hypotheses
     assert default_result.num_inliers >= default_result.config.solve.min_inliers
+
+
+def decoy_scene(seed: int = 11):
+    """Keypoints and descriptors where 60 matches follow a decoy motion and only 40 the true one,
+    while the true motion overlays the whole target cloud: support favours the decoy, keypoint
+    fitness the truth."""
+    from rmbp_rs.demo import rotation_about
+
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(0, 3, 2000), rng.uniform(0, 2, 2000)
+    source = np.stack([x, y, 0.3 * np.sin(2 * x) * np.cos(3 * y)], axis=1)
+
+    def motion(axis, degrees, t):
+        T = np.eye(4)
+        T[:3, :3] = rotation_about(np.asarray(axis, float), degrees)
+        T[:3, 3] = t
+        return T
+
+    truth, decoy = motion([0.2, 1, 0.3], 35.0, [0.4, -0.2, 0.3]), motion([1, -0.4, 0.2], 80.0, [-1.5, 0.8, 2.0])
+    rows = rng.permutation(2000)
+    true_rows, decoy_rows = rows[:40], rows[40:100]
+    target = np.concatenate([source @ truth[:3, :3].T + truth[:3, 3], source[decoy_rows] @ decoy[:3, :3].T + decoy[:3, 3]])
+    desc_source = rng.normal(size=(2000, 32)).astype(np.float32)
+    desc_target = rng.normal(size=(2060, 32)).astype(np.float32)
+    desc_target[true_rows] = desc_source[true_rows]
+    desc_target[2000:] = desc_source[decoy_rows]
+    return source, target, desc_source, desc_target, truth, decoy
+
+
+@pytest.mark.parametrize("verify", ["fitness", "support"])
+def test_keypoint_fitness_picks_the_pose_that_overlays_the_clouds(verify):
+    source, target, desc_source, desc_target, truth, decoy = decoy_scene()
+    config = RegistrationConfig(solve=SolveConfig(verify=verify, max_correspondence_distance=0.02))
+    result = register(source, target, keypoints=(source, target), descriptors=(desc_source, desc_target), config=config)
+    assert result.converged, result.reason
+    expected = truth if verify == "fitness" else decoy
+    assert_pose(result.T_target_source, expected, f"verify={verify}")
+    if verify == "fitness":
+        assert result.parameters["num_hypotheses"] >= 2
+        assert result.parameters["chosen_keypoint_fitness"] > 0.9
 
 
 def test_unrelated_clouds_fail_with_a_reason():
