@@ -269,6 +269,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
     let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
+    let repeated = ss.len() < n || st.len() < n;
     let s = Cloud { points: points_source, sites: &ss, knn: knn_s, far: far_s };
     let t = Cloud { points: points_target, sites: &st, knn: knn_t, far: far_t };
 
@@ -319,11 +320,14 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                         v.truncate(cap);
                     }
                 };
-                // At most MAX_INCOMPATIBLE_PER_SITE per site (nearest, then lowest index).
-                scr.inc_sited.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+                // At most MAX_INCOMPATIBLE_PER_SITE per site (nearest, then lowest index); with
+                // one match per site (no repeated points) the cap cannot bind.
+                if repeated {
+                    scr.inc_sited.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
+                }
                 let mut run = 0;
                 for (c, &(site, key, j)) in scr.inc_sited.iter().enumerate() {
-                    run = if c > 0 && scr.inc_sited[c - 1].0 == site { run + 1 } else { 0 };
+                    run = if repeated && c > 0 && scr.inc_sited[c - 1].0 == site { run + 1 } else { 0 };
                     if run < MAX_INCOMPATIBLE_PER_SITE {
                         scr.inc.push((key, j));
                     }

@@ -55,14 +55,15 @@ impl Sites {
         // Key: the bit patterns with -0.0 folded into 0.0 (x + 0.0 does that), so equal positions
         // (as `==` sees them) get equal keys. NaN is rejected before this is called.
         let key = |p: &Point3| [(p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits(), (p[2] + 0.0).to_bits()];
-        let mut order: Vec<u32> = (0..n as u32).collect();
-        // Stable sort: equal keys stay in index order, so each group's first member is its
-        // smallest index.
-        order.par_sort_by_key(|&i| key(&points[i as usize]));
+        // Keys computed once; (key, index) pairs are distinct, so an unstable sort gives the
+        // same order as a stable sort by key: each group's first member is its smallest index.
+        let mut keyed: Vec<([u64; 3], u32)> = points.iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
+        keyed.par_sort_unstable();
+        let order: Vec<u32> = keyed.iter().map(|&(_, i)| i).collect();
         // Group starts; each group is one site, first named by its smallest member.
         let mut groups: Vec<(u32, u32)> = Vec::new(); // (start in `order`, first member)
-        for (pos, &i) in order.iter().enumerate() {
-            if pos == 0 || key(&points[order[pos - 1] as usize]) != key(&points[i as usize]) {
+        for (pos, &(k, i)) in keyed.iter().enumerate() {
+            if pos == 0 || keyed[pos - 1].0 != k {
                 groups.push((pos as u32, i));
             }
         }
@@ -112,7 +113,7 @@ pub fn dist2(a: &Point3, b: &Point3) -> f64 {
 }
 
 /// Leaf size of [`SiteTree`].
-const LEAF: usize = 8;
+const LEAF: usize = 32;
 
 /// One kd-tree node: a leaf (`left == u32::MAX`) over `pts[lo..hi]`, or a split at `split` along
 /// `dim` with children `left` (coordinates <= split) and `right` (coordinates >= split).
@@ -143,6 +144,9 @@ pub struct SiteTree<'a> {
     pts: Vec<Point3>,
     /// `ids[t]`: the index (into `positions`) of `pts[t]`.
     ids: Vec<u32>,
+    /// The coordinates of `pts` by axis, padded with `LEAF` copies of the last point so that a
+    /// leaf scan can always read `LEAF` lanes (branch-free distance loop).
+    axes: [Vec<f64>; 3],
     nodes: Vec<Node>,
 }
 
@@ -156,8 +160,14 @@ impl<'a> SiteTree<'a> {
         if n > 0 {
             build(positions, &mut ids, 0, &mut nodes);
         }
-        let pts = ids.iter().map(|&i| positions[i as usize]).collect();
-        SiteTree { positions, pts, ids, nodes }
+        let pts: Vec<Point3> = ids.iter().map(|&i| positions[i as usize]).collect();
+        let axes = std::array::from_fn(|d| {
+            let mut v: Vec<f64> = pts.iter().map(|p| p[d]).collect();
+            let last = v.last().copied().unwrap_or(0.0);
+            v.extend(std::iter::repeat_n(last, LEAF));
+            v
+        });
+        SiteTree { positions, pts, ids, axes, nodes }
     }
 
     /// Number of positions in the tree.
@@ -191,10 +201,25 @@ impl<'a> SiteTree<'a> {
     #[inline]
     fn scan_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
         let nd = &self.nodes[node];
-        for t in nd.lo as usize..nd.hi as usize {
-            let id = self.ids[t];
-            if id != exclude {
-                offer(best, m, dist2(q, &self.pts[t]), id);
+        let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
+        // All LEAF lanes at once (the padding makes that safe), in dist2's x, y, z order so the
+        // values are bit-identical; then only the leaf's own lanes are offered.
+        let (xs, ys, zs) = (&self.axes[0][lo..lo + LEAF], &self.axes[1][lo..lo + LEAF], &self.axes[2][lo..lo + LEAF]);
+        let mut d2 = [0f64; LEAF];
+        for l in 0..LEAF {
+            let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
+            d2[l] = dx * dx + dy * dy + dz * dz;
+        }
+        let mut worst = if best.len() == m { best[m - 1].0 } else { f64::INFINITY };
+        for (l, &d) in d2.iter().enumerate().take(len) {
+            if d <= worst {
+                let id = self.ids[lo + l];
+                if id != exclude {
+                    offer(best, m, d, id);
+                    if best.len() == m {
+                        worst = best[m - 1].0;
+                    }
+                }
             }
         }
     }
@@ -469,268 +494,13 @@ fn far_sample(positions: &[Point3], l: usize, q: usize, seed: u64) -> (Vec<u32>,
     (in_sample, sample_pos)
 }
 
-/// A uniform voxel grid over a set of positions, answering the same exact queries as
-/// [`SiteTree::nearest_other`] (same (squared distance, index) order, same `dist2` values), usually
-/// several times faster on spread-out 3-D data. Points are stored contiguously in cell order. A
-/// query scans cells in shells of growing Chebyshev radius around its own cell, skipping cells
-/// whose box is provably farther than the current m-th candidate, and stops once every unvisited
-/// cell is provably farther (the bounds carry a safety margin far above rounding error, so no
-/// candidate, tied or not, is ever missed). [`SiteGrid::new`] declines (returns `None`) when the
-/// data are too unevenly spread for a grid (flat or clustered clouds): use the tree then.
-struct SiteGrid {
-    lo: [f64; 3],
-    size: f64,
-    inv: f64,
-    dims: [usize; 3],
-    /// CSR cell starts into `pts` (length cells + 1).
-    starts: Vec<u32>,
-    pts: Vec<Point3>,
-    ids: Vec<u32>,
-    /// Safety margin on distance bounds.
-    margin: f64,
-}
-
-impl SiteGrid {
-    /// A grid with about `occ` points per cell, or `None` when unsuitable.
-    fn new(positions: &[Point3], occ: f64) -> Option<SiteGrid> {
-        let n = positions.len();
-        if n < 64 {
-            return None;
-        }
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in positions {
-            for d in 0..3 {
-                lo[d] = lo[d].min(p[d]);
-                hi[d] = hi[d].max(p[d]);
-            }
-        }
-        let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-        let emax = ext[0].max(ext[1]).max(ext[2]);
-        if !(emax > 0.0) || !emax.is_finite() {
-            return None;
-        }
-        let target = (n as f64 / occ).max(1.0);
-        let vol: f64 = ext.iter().map(|&e| e.max(emax * 1e-3)).product();
-        let size = (vol / target).cbrt();
-        if !(size > 0.0) || !size.is_finite() {
-            return None;
-        }
-        let inv = 1.0 / size;
-        let mut dims = [1usize; 3];
-        let mut cells = 1f64;
-        for d in 0..3 {
-            let c = (ext[d] * inv).floor() + 1.0;
-            cells *= c;
-            dims[d] = c as usize;
-        }
-        if cells > 4.0 * n as f64 + 64.0 {
-            return None;
-        }
-        let cell_of = |p: &Point3| -> usize {
-            let mut c = [0usize; 3];
-            for d in 0..3 {
-                c[d] = (((p[d] - lo[d]) * inv) as usize).min(dims[d] - 1);
-            }
-            (c[2] * dims[1] + c[1]) * dims[0] + c[0]
-        };
-        let ncells = dims[0] * dims[1] * dims[2];
-        let keys: Vec<u32> = positions.par_iter().with_min_len(4096).map(|p| cell_of(p) as u32).collect();
-        let mut starts = vec![0u32; ncells + 1];
-        for &k in &keys {
-            starts[k as usize + 1] += 1;
-        }
-        // Clustering guard: mean occupancy seen by a point.
-        let seen: f64 = starts.iter().map(|&c| c as f64 * c as f64).sum::<f64>() / n as f64;
-        if seen > 8.0 * occ + 8.0 {
-            return None;
-        }
-        for c in 0..ncells {
-            starts[c + 1] += starts[c];
-        }
-        let mut fill = starts.clone();
-        let mut ids = vec![0u32; n];
-        for (i, &k) in keys.iter().enumerate() {
-            ids[fill[k as usize] as usize] = i as u32;
-            fill[k as usize] += 1;
-        }
-        let pts = ids.iter().map(|&i| positions[i as usize]).collect();
-        let amax = lo.iter().chain(hi.iter()).fold(0f64, |a, &x| a.max(x.abs()));
-        let margin = 1e-7 * size + 1e-12 * (amax + emax);
-        Some(SiteGrid { lo, size, inv, dims, starts, pts, ids, margin })
-    }
-
-    fn len(&self) -> usize {
-        self.pts.len()
-    }
-
-    /// As [`SiteTree::nearest_other`]: the `m` nearest points other than index `exclude`.
-    fn nearest_other(&self, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
-        best.clear();
-        if m == 0 {
-            return;
-        }
-        let mut cq = [0i64; 3];
-        for d in 0..3 {
-            let c = ((q[d] - self.lo[d]) * self.inv).floor();
-            cq[d] = (c.max(0.0) as i64).min(self.dims[d] as i64 - 1);
-        }
-        let dims = [self.dims[0] as i64, self.dims[1] as i64, self.dims[2] as i64];
-        let margin = self.margin;
-        let size = self.size;
-        let lo = self.lo;
-        // Lower bound of the squared distance from q to cell c's box (1-D part).
-        let gap = |d: usize, c: i64| -> f64 {
-            let a = lo[d] + c as f64 * size;
-            let b = lo[d] + (c + 1) as f64 * size;
-            let g = (a - q[d]).max(q[d] - b) - margin;
-            if g > 0.0 {
-                g * g
-            } else {
-                0.0
-            }
-        };
-        let mut r = 0i64;
-        loop {
-            let (z0, z1) = ((cq[2] - r).max(0), (cq[2] + r).min(dims[2] - 1));
-            let (y0, y1) = ((cq[1] - r).max(0), (cq[1] + r).min(dims[1] - 1));
-            let (x0, x1) = ((cq[0] - r).max(0), (cq[0] + r).min(dims[0] - 1));
-            for z in z0..=z1 {
-                let gz = gap(2, z);
-                let zs = (z - cq[2]).abs() == r;
-                for y in y0..=y1 {
-                    let gzy = gz + gap(1, y);
-                    if best.len() == m && gzy * (1.0 - 1e-12) > best[m - 1].0 {
-                        continue;
-                    }
-                    let row = ((z * dims[1] + y) * dims[0]) as usize;
-                    let edge = zs || (y - cq[1]).abs() == r;
-                    let visit = |x: i64, best: &mut Vec<(f64, u32)>| {
-                        let g = gzy + gap(0, x);
-                        if best.len() == m && g * (1.0 - 1e-12) > best[m - 1].0 {
-                            return;
-                        }
-                        let c = row + x as usize;
-                        // `worst`: the current m-th distance (a point farther than it is never
-                        // taken; `offer` decides ties and the rest).
-                        let mut worst = if best.len() == m { best[m - 1].0 } else { f64::INFINITY };
-                        for t in self.starts[c] as usize..self.starts[c + 1] as usize {
-                            let d2 = dist2(q, &self.pts[t]);
-                            if d2 <= worst {
-                                let id = self.ids[t];
-                                if id != exclude {
-                                    offer(best, m, d2, id);
-                                    if best.len() == m {
-                                        worst = best[m - 1].0;
-                                    }
-                                }
-                            }
-                        }
-                    };
-                    if edge {
-                        for x in x0..=x1 {
-                            visit(x, best);
-                        }
-                    } else {
-                        if cq[0] - r >= 0 {
-                            visit(cq[0] - r, best);
-                        }
-                        if cq[0] + r < dims[0] && r > 0 {
-                            visit(cq[0] + r, best);
-                        }
-                    }
-                }
-            }
-            // Lower bound on the distance to any cell outside the block of radius r.
-            let mut dmin = f64::INFINITY;
-            for d in 0..3 {
-                if cq[d] - r > 0 {
-                    dmin = dmin.min(q[d] - (lo[d] + (cq[d] - r) as f64 * size));
-                }
-                if cq[d] + r + 1 < dims[d] {
-                    dmin = dmin.min((lo[d] + (cq[d] + r + 1) as f64 * size) - q[d]);
-                }
-            }
-            if dmin == f64::INFINITY {
-                return; // every cell visited
-            }
-            if best.len() == m {
-                let dl = (dmin - margin).max(0.0);
-                if dl * dl * (1.0 - 1e-12) > best[m - 1].0 {
-                    return;
-                }
-            }
-            r += 1;
-        }
-    }
-}
-
-/// Points per grid cell for m-nearest queries.
-fn grid_occupancy(m: usize) -> f64 {
-    (m as f64 / 5.0).max(1.0)
-}
-
-/// The k-NN lists and far thresholds of one cloud's sites, exactly as
-/// `knn_lists(&SiteTree::new(positions), k)` and `far_thresholds(&SiteTree::new(positions), l,
-/// method)` (bit-identical), but with voxel grids where the data suit them.
+/// The k-NN lists and far thresholds of one cloud's sites: `knn_lists` and `far_thresholds` on one
+/// [`SiteTree`]. (A voxel-grid search with the same exact answers was 20-30% faster than the
+/// tree with 8-point leaves; with 32-point leaves and a branch-free leaf scan the tree is as fast
+/// or faster on every input measured, so the grid was removed.)
 pub fn neighborhoods(positions: &[Point3], k: usize, l: usize, method: FarMethod) -> (KnnLists, FarThresholds) {
-    let s = positions.len();
-    let stride = k.min(s.saturating_sub(1));
-    let grid = if stride > 0 { SiteGrid::new(positions, grid_occupancy(stride)) } else { None };
-    let Some(grid) = grid else {
-        let tree = SiteTree::new(positions);
-        return (knn_lists(&tree, k), far_thresholds(&tree, l, method));
-    };
-    debug_assert_eq!(grid.len(), s);
-    // k-NN in grid order, scattered back to site order.
-    let m = stride;
-    let mut by_grid = vec![0u32; s * m];
-    by_grid.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
-        grid.nearest_other(&grid.pts[t], grid.ids[t], m, buf);
-        for (slot, &(_, b)) in row.iter_mut().zip(buf.iter()) {
-            *slot = b;
-        }
-    });
-    let mut pos_of = vec![0u32; s];
-    for (t, &id) in grid.ids.iter().enumerate() {
-        pos_of[id as usize] = t as u32;
-    }
-    let mut neighbors = vec![0u32; s * m];
-    neighbors.par_chunks_mut(m).enumerate().with_min_len(256).for_each(|(a, row)| {
-        let t = pos_of[a] as usize;
-        row.copy_from_slice(&by_grid[t * m..(t + 1) * m]);
-    });
-    drop(by_grid);
-    let knn = finish_knn(s, stride, neighbors);
-    // Far thresholds.
-    let far = (|| {
-        if l + 2 > s {
-            return None;
-        }
-        let (q, exact_below, seed) = match method {
-            FarMethod::Exact => return None,
-            FarMethod::Sampled { q, exact_below, seed } => (q.max(1), exact_below, seed),
-        };
-        if q > l || s <= exact_below {
-            return None;
-        }
-        let (in_sample, sample_pos) = far_sample(positions, l, q, seed);
-        let sgrid = SiteGrid::new(&sample_pos, grid_occupancy(q))?;
-        // Queries in the full grid's order (neighbouring queries touch the same cells).
-        let mut by_grid = vec![0f64; s];
-        by_grid.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, r)| {
-            let a = grid.ids[t] as usize;
-            sgrid.nearest_other(&grid.pts[t], in_sample[a], q, buf);
-            *r = buf[q - 1].0;
-        });
-        let mut r2 = vec![0f64; s];
-        for (t, &id) in grid.ids.iter().enumerate() {
-            r2[id as usize] = by_grid[t];
-        }
-        Some(FarThresholds { r2, tie: vec![u32::MAX; s], exact: false })
-    })();
-    let far = far.unwrap_or_else(|| far_thresholds(&SiteTree::new(positions), l, method));
-    (knn, far)
+    let tree = SiteTree::new(positions);
+    (knn_lists(&tree, k), far_thresholds(&tree, l, method))
 }
 
 #[cfg(test)]
@@ -877,13 +647,14 @@ mod tests {
     }
 
     #[test]
-    fn grid_neighborhoods_match_the_tree_exactly() {
+    fn neighborhoods_match_brute_force_on_larger_clouds() {
+        // Clouds of many 32-point leaves, in the shapes that stress a kd-tree.
         let mut rng = Rng::new(21);
-        for trial in 0..16 {
-            let n = 100 + rng.below(3000);
+        for trial in 0..8 {
+            let n = 1000 + rng.below(3000);
             let pts: Vec<Point3> = match trial % 4 {
                 // Integer lattice: many exact distance ties.
-                0 => grid_points(&mut rng, n, 6 + trial),
+                0 => grid_points(&mut rng, n, 10 + trial),
                 // Uniform in a box, offset far from the origin.
                 1 => (0..n).map(|_| [1e3 + rng.uniform(), 2e3 + 2.0 * rng.uniform(), rng.uniform() - 5.0]).collect(),
                 // Mostly uniform plus a dense cluster.
@@ -894,18 +665,14 @@ mod tests {
                 _ => (0..n).map(|_| [rng.uniform(), rng.uniform(), 0.0]).collect(),
             };
             let sites = Sites::new(&pts);
-            let tree = SiteTree::new(&sites.positions);
-            for (k, l, q) in [(16usize, 120usize, 16usize), (5, 100, 16), (1, 60, 4)] {
-                let method = FarMethod::Sampled { q, exact_below: 0, seed: 3 };
-                let (knn, far) = neighborhoods(&sites.positions, k, l, method);
-                let want_knn = knn_lists(&tree, k);
-                let want_far = far_thresholds(&tree, l, method);
-                assert_eq!(knn.neighbors, want_knn.neighbors, "trial {trial} k {k}");
-                assert_eq!(knn.reverse, want_knn.reverse);
-                assert_eq!(knn.reverse_offsets, want_knn.reverse_offsets);
-                assert_eq!(far.r2, want_far.r2, "trial {trial} l {l}");
-                assert_eq!(far.tie, want_far.tie);
-                assert_eq!(far.exact, want_far.exact);
+            for k in [16usize, 5, 1] {
+                let (knn, far) = neighborhoods(&sites.positions, k, 120, FarMethod::Exact);
+                for a in (0..sites.len()).step_by(17) {
+                    let sorted = brute_sorted(&sites.positions, a);
+                    let want: Vec<u32> = sorted.iter().take(knn.stride).map(|x| x.1).collect();
+                    assert_eq!(knn.of(a as u32), &want[..], "trial {trial} k {k} site {a}");
+                    assert_eq!((far.r2[a], far.tie[a]), sorted[120], "trial {trial} site {a}");
+                }
             }
         }
     }
