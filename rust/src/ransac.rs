@@ -5,7 +5,9 @@
 //! `CorrespondenceCheckerBasedOnEdgeLength`; the triangle is not a sliver), fitted by
 //! Kabsch/Umeyama (SVD, reflection-safe) and scored by its inlier count: correspondences with
 //! `|T p - q| < max_correspondence_distance`. The best hypothesis is refitted by least squares on
-//! its inliers until the inlier set stops changing.
+//! its inliers until the inlier set stops changing; on request the best few distinct ones are
+//! kept and refitted too ([`RansacConfig::num_hypotheses`]), for a caller that verifies them by
+//! another criterion.
 //!
 //! Determinism: hypothesis `h` draws its sample from a generator seeded by `(seed, h)` alone;
 //! hypotheses run in fixed-size batches in parallel, the best is the one with most inliers (ties:
@@ -123,7 +125,7 @@ pub fn ransac(
     let wanted = config.num_hypotheses.max(1);
     let radius = source.iter().map(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt()).fold(0.0, f64::max);
     let same = |a: &Candidate, b: &Candidate| {
-        (a.rotation - b.rotation).norm() * radius + (a.translation - b.translation).norm() <= max_correspondence_distance
+        same_pose(&a.rotation, &a.translation, &b.rotation, &b.translation, radius, max_correspondence_distance)
     };
     let mut top: Vec<Candidate> = Vec::new();
     let mut drawn = 0usize;
@@ -197,10 +199,7 @@ pub fn ransac(
     refitted.sort_by_key(|h| std::cmp::Reverse(count_true(&h.2)));
     let mut distinct: Vec<(Matrix3<f64>, Vector3<f64>, Vec<bool>)> = Vec::with_capacity(refitted.len());
     for h in refitted {
-        let moved_apart = |k: &(Matrix3<f64>, Vector3<f64>, Vec<bool>)| {
-            (k.0 - h.0).norm() * radius + (k.1 - h.1).norm() > max_correspondence_distance
-        };
-        if distinct.iter().all(moved_apart) {
+        if !distinct.iter().any(|k| same_pose(&k.0, &k.1, &h.0, &h.1, radius, max_correspondence_distance)) {
             distinct.push(h);
         }
     }
@@ -225,6 +224,12 @@ pub fn ransac(
         inlier_rmse: (sum_squares / num_inliers as f64).sqrt(),
         hypotheses,
     })
+}
+
+/// Whether two poses (on the centred source) move no point within `radius` of the centroid apart
+/// by more than `distance`: `|R1 - R2|_F * radius + |t1 - t2|` bounds that displacement.
+fn same_pose(r1: &Matrix3<f64>, t1: &Vector3<f64>, r2: &Matrix3<f64>, t2: &Vector3<f64>, radius: f64, distance: f64) -> bool {
+    (r1 - r2).norm() * radius + (t1 - t2).norm() <= distance
 }
 
 /// A hypothesis's exact (f64) inliers, then (with `refit`) least squares on them until the inlier
