@@ -32,7 +32,8 @@
 //! as m. Without the cap those copies and their neighbours take the graph's largest degrees, and
 //! λ from Simon's condition (`exp(2 / max degree)`) is set by the largest degree, so every other
 //! match's evidence weakens. Measured (`tests/test_rmbp.py`, 60 copies of one source point among
-//! 1,200 matches at ratio 1/8): inlier recall 0.45 without the cap, 0.77 with no copies at all.
+//! 1,200 matches at ratio 1/8): inlier recall 0.45 without the cap, 0.87 with it, 0.77 with no
+//! copies at all.
 //!
 //! **Caps.** Each node ranks its candidate edges, compatible ones by `|p_i - p_j|^2 + |q_i - q_j|^2`,
 //! incompatible ones by the squared distance in the cloud where the pair is close (ties by the other
