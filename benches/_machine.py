@@ -1,4 +1,5 @@
-"""What every Python benchmark prints first: the machine and the library versions."""
+"""What every Python benchmark shares: the machine and library versions it prints first, and its
+timer."""
 
 from __future__ import annotations
 
@@ -34,11 +35,13 @@ def describe(packages: tuple[str, ...] = ("numpy", "rmbp_rs")) -> str:
     )
 
 
-def median_seconds(function, repeats: int) -> float:
-    times = []
+def timed(function, repeats: int):
+    """(median wall seconds over `repeats` calls, the last call's result)."""
+    times, result = [], None
     for _ in range(repeats):
         start = time.perf_counter()
-        function()
+        result = function()
         times.append(time.perf_counter() - start)
     times.sort()
-    return times[len(times) // 2]
+    middle = len(times) // 2
+    return (times[middle] if len(times) % 2 else 0.5 * (times[middle - 1] + times[middle])), result

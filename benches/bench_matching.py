@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _machine import describe  # noqa: E402
+from _machine import describe, timed  # noqa: E402
 
 TARGET_VS_MATMUL = 1.25
 TARGET_VS_FAISS = 0.7
@@ -45,16 +45,6 @@ def unit_descriptors(rng: np.random.Generator, n: int, dim: int) -> np.ndarray:
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     return np.ascontiguousarray(x)
 
-
-def timed(function, repeats: int):
-    """(median seconds, last result)."""
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    times.sort()
-    return times[len(times) // 2], result
 
 
 def mutual_pairs(nn_st: np.ndarray, nn_ts: np.ndarray) -> np.ndarray:

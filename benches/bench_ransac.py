@@ -30,24 +30,20 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _machine import describe  # noqa: E402
+from _machine import describe, timed  # noqa: E402
+
+from rmbp_rs.demo import rotation_about  # noqa: E402
+from rmbp_rs.stress import pose_errors  # noqa: E402
 
 N = 5000
 THRESHOLD = 0.05
 TARGET_SPEEDUP = 10.0
 
-
-def rotation_about(axis: np.ndarray, degrees: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=float) / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    theta = np.deg2rad(degrees)
-    return np.eye(3) + np.sin(theta) * k + (1 - np.cos(theta)) * (k @ k)
 
 
 def make_matches(inlier_every: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -65,21 +61,6 @@ def make_matches(inlier_every: int, seed: int = 0) -> tuple[np.ndarray, np.ndarr
     return source, target, is_inlier, T
 
 
-def pose_errors(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
-    """(rotation error in degrees, translation error in metres)."""
-    # |R_e - R_t|_F = 2 sqrt(2) sin(angle / 2), accurate for small angles.
-    chord = np.linalg.norm(estimate[:3, :3] - truth[:3, :3]) / (2.0 * np.sqrt(2.0))
-    return float(np.degrees(2.0 * np.arcsin(min(chord, 1.0)))), float(np.linalg.norm(estimate[:3, 3] - truth[:3, 3]))
-
-
-def timed(function, repeats: int):
-    """(median seconds, last result)."""
-    times, result = [], None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        result = function()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times)), result
 
 
 def main() -> int:

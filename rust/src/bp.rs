@@ -139,18 +139,7 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
 mod tests {
     use super::*;
 
-    struct Rng(u64);
-    impl Rng {
-        fn next(&mut self) -> u64 {
-            crate::rng::splitmix64(&mut self.0)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn below(&mut self, n: usize) -> usize {
-            (self.next() % n as u64) as usize
-        }
-    }
+    use crate::rng::TestRng as Rng;
 
     fn potential(lambda: f64, compat: bool, a: usize, b: usize) -> f64 {
         // F+ = [[1,1],[1,λ]], F- = [[λ,λ],[λ,1]] (eq. 6).

@@ -383,18 +383,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
 mod tests {
     use super::*;
 
-    struct Rng(u64);
-    impl Rng {
-        fn next(&mut self) -> u64 {
-            crate::rng::splitmix64(&mut self.0)
-        }
-        fn uniform(&mut self) -> f64 {
-            (self.next() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        fn below(&mut self, n: usize) -> usize {
-            (self.next() % n as u64) as usize
-        }
-    }
+    use crate::rng::TestRng as Rng;
 
     /// O(N^2) construction of the same definition with brute-force ranks.
     fn brute_graph(ps: &[Point3], pt: &[Point3], p: &GraphParams) -> Vec<(u32, u32, bool)> {

@@ -507,22 +507,7 @@ pub fn neighborhoods(positions: &[Point3], k: usize, l: usize, method: FarMethod
 mod tests {
     use super::*;
 
-    /// Tiny seeded generator for the tests.
-    pub(crate) struct Rng(u64);
-    impl Rng {
-        pub(crate) fn new(seed: u64) -> Rng {
-            Rng(seed)
-        }
-        pub(crate) fn next_u64(&mut self) -> u64 {
-            splitmix64(&mut self.0)
-        }
-        pub(crate) fn uniform(&mut self) -> f64 {
-            (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-        }
-        pub(crate) fn below(&mut self, n: usize) -> usize {
-            (self.next_u64() % n as u64) as usize
-        }
-    }
+    use crate::rng::TestRng as Rng;
 
     /// Brute force: all other sites sorted by (d2, index).
     fn brute_sorted(pos: &[Point3], a: usize) -> Vec<(f64, u32)> {

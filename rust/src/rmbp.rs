@@ -375,12 +375,7 @@ fn validate(
 mod tests {
     use super::*;
 
-    struct Rng(u64);
-    impl Rng {
-        fn uniform(&mut self) -> f64 {
-            crate::rng::unit(&mut self.0)
-        }
-    }
+    use crate::rng::TestRng as Rng;
 
     /// `n_in` inliers on a wavy surface (rigid motion between clouds) then `n_out` uniform outliers.
     fn stress(n_in: usize, n_out: usize, seed: u64) -> (Vec<Point3>, Vec<Point3>) {

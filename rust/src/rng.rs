@@ -25,3 +25,26 @@ pub fn splitmix64(state: &mut u64) -> u64 {
 pub fn unit(state: &mut u64) -> f64 {
     (splitmix64(state) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
+
+/// The unit tests' generator: a SplitMix64 stream from `seed` (`TestRng(seed)` or
+/// `TestRng::new(seed)`).
+#[cfg(test)]
+pub(crate) struct TestRng(pub(crate) u64);
+
+#[cfg(test)]
+impl TestRng {
+    pub(crate) fn new(seed: u64) -> TestRng {
+        TestRng(seed)
+    }
+    pub(crate) fn next_u64(&mut self) -> u64 {
+        splitmix64(&mut self.0)
+    }
+    /// Uniform in [0, 1).
+    pub(crate) fn uniform(&mut self) -> f64 {
+        unit(&mut self.0)
+    }
+    /// Uniform in `0..n` (modulo; the bias is irrelevant for test data).
+    pub(crate) fn below(&mut self, n: usize) -> usize {
+        (self.next_u64() % n as u64) as usize
+    }
+}
