@@ -283,6 +283,25 @@ def test_keypoint_fitness_is_open3d_evaluate_registration():
         assert rmse[h] == pytest.approx(expected.inlier_rmse, rel=1e-9)
 
 
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        ({"keypoints_source": np.zeros((0, 3))}, "keypoints_source"),
+        ({"keypoints_target": np.full((5, 3), np.nan)}, "keypoints_target.*nan"),
+        ({"keypoints_source": np.zeros((5, 2))}, r"keypoints_source.*\(N, 3\)"),
+        ({"keypoints_target": np.zeros((5, 3), dtype=object)}, "keypoints_target"),
+        ({"hypotheses": np.eye(4)}, r"hypotheses.*\(4, 4\)"),
+        ({"hypotheses": np.full((1, 4, 4), np.inf)}, "hypotheses"),
+        ({"max_correspondence_distance": 0.0}, "max_correspondence_distance"),
+    ],
+)
+def test_keypoint_fitness_refuses_bad_input(change, match):
+    arguments = {"keypoints_source": np.ones((5, 3)), "keypoints_target": np.ones((5, 3)), "hypotheses": np.eye(4)[None], "max_correspondence_distance": 0.1}
+    arguments.update(change)
+    with pytest.raises(InvalidInputError, match=match):
+        keypoint_fitness(arguments.pop("keypoints_source"), arguments.pop("keypoints_target"), arguments.pop("hypotheses"), **arguments)
+
+
 def test_default_solve_counts_support_over_nearest_matches(default_result):
     parameters = default_result.parameters
     # Every source keypoint's nearest target is a candidate, more than the mutual matches.

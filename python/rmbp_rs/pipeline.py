@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._engine import PutativeMatches, putative_matches, ransac, rmbp
-from rmbp_rs._validate import as_float_matrix
+from rmbp_rs._validate import as_float_matrix, positive_number
 from rmbp_rs.config import RansacConfig, RMBPConfig
 from rmbp_rs.io import write_atomically
 
@@ -57,6 +57,7 @@ __all__ = [
     "downsample",
     "filter_matches",
     "format_belief_match_file",
+    "keypoint_fitness",
     "load_cloud",
     "match",
     "read_3dmatch_log",
@@ -833,18 +834,22 @@ def keypoint_fitness(
     gives every hypothesis). One nearest-neighbour index over the target serves all hypotheses."""
     import open3d.core as o3c
 
-    source = np.asarray(keypoints_source, dtype=np.float64)
-    index = o3c.nns.NearestNeighborSearch(o3c.Tensor(np.ascontiguousarray(keypoints_target, dtype=np.float64)))
+    source = as_float_matrix("keypoints_source", keypoints_source, dtype=np.float64, columns=3)
+    target = as_float_matrix("keypoints_target", keypoints_target, dtype=np.float64, columns=3)
+    poses = np.asarray(hypotheses)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.issubdtype(poses.dtype, np.floating) or not np.isfinite(poses).all():
+        raise InvalidInputError(f"hypotheses: expected a finite float (H, 4, 4) array, got shape {poses.shape} of {poses.dtype}")
+    limit = positive_number("max_correspondence_distance", max_correspondence_distance) ** 2
+    index = o3c.nns.NearestNeighborSearch(o3c.Tensor(target))
     index.knn_index()
-    fitness = np.zeros(len(hypotheses))
-    rmse = np.zeros(len(hypotheses))
-    limit = max_correspondence_distance**2
-    for h, T in enumerate(np.asarray(hypotheses, dtype=np.float64)):
+    fitness = np.zeros(len(poses))
+    rmse = np.zeros(len(poses))
+    for h, T in enumerate(poses.astype(np.float64)):
         moved = np.ascontiguousarray(source @ T[:3, :3].T + T[:3, 3])
         _, squared = index.knn_search(o3c.Tensor(moved), 1)
         d2 = squared.numpy().reshape(-1)
         close = d2 < limit
-        fitness[h] = np.count_nonzero(close) / max(len(source), 1)
+        fitness[h] = np.count_nonzero(close) / len(source)
         rmse[h] = float(np.sqrt(d2[close].mean())) if close.any() else 0.0
     return fitness, rmse
 
