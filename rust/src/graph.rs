@@ -258,6 +258,52 @@ fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: u
     }
 }
 
+/// Empty slot of [`merge_tags`]'s table (no candidate has all bits set: j < 2^32).
+const EMPTY: u64 = u64::MAX;
+/// Slots of [`merge_tags`]'s table (a power of two).
+const TABLE: usize = 256;
+
+/// One entry per distinct `j` of `cand` (entries `(j << 4) | tags`), with the tags of all its
+/// entries or-ed, into `merged` (in no particular order). Short lists (the usual case: 2(k+1)
+/// sites and their reverse lists) go through a small open-addressing table, which is cheaper
+/// than sorting them; `table` is all [`EMPTY`] before and after, `used` is scratch. Long lists
+/// (repeated points) are sorted.
+fn merge_tags(cand: &mut [u64], table: &mut [u64], used: &mut Vec<u8>, merged: &mut Vec<u64>) {
+    merged.clear();
+    if cand.len() <= TABLE / 2 {
+        for &c in cand.iter() {
+            let j = c >> 4;
+            let mut h = ((j as u32).wrapping_mul(0x9E37_79B1) >> 24) as usize;
+            loop {
+                let e = table[h];
+                if e == EMPTY {
+                    table[h] = c;
+                    used.push(h as u8);
+                    break;
+                }
+                if e >> 4 == j {
+                    table[h] = e | (c & 15);
+                    break;
+                }
+                h = (h + 1) & (TABLE - 1);
+            }
+        }
+        for &h in used.iter() {
+            merged.push(table[h as usize]);
+            table[h as usize] = EMPTY;
+        }
+        used.clear();
+        return;
+    }
+    cand.sort_unstable();
+    for &c in cand.iter() {
+        match merged.last_mut() {
+            Some(last) if *last >> 4 == c >> 4 => *last |= c & 15,
+            _ => merged.push(c),
+        }
+    }
+}
+
 /// Builds the graph over matches `points_source[i] <-> points_target[i]` (equal lengths, finite).
 pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &GraphParams) -> MatchGraph {
     assert_eq!(points_source.len(), points_target.len());
@@ -277,32 +323,42 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     // Pass 1: each node's selection, encoded (j << 1) | compatible, ascending.
     struct Scratch {
         cand: Vec<u64>,
+        merged: Vec<u64>,
+        table: Vec<u64>,
+        used: Vec<u8>,
         comp: Vec<(f64, u32)>,
         inc: Vec<(f64, u32)>,
         inc_sited: Vec<(u64, f64, u32)>,
     }
-    let selections: Vec<Vec<u64>> = (0..n)
-        .into_par_iter()
+    // Nodes are processed in the source kd-tree's order of their sites: consecutive nodes share
+    // most of their source-side candidates, which then come from cache (at 500k matches in input
+    // order, nearly every candidate was a cache miss). Each node's selection depends on nothing
+    // but the node, so the order changes no result.
+    let order: Vec<u32> = s.knn.order.iter().flat_map(|&a| ss.members_of(a).iter().copied()).collect();
+    let in_order: Vec<Vec<u64>> = order
+        .par_iter()
         .with_min_len(256)
         .map_init(
-            || Scratch { cand: Vec::new(), comp: Vec::new(), inc: Vec::new(), inc_sited: Vec::new() },
-            |scr, i| {
+            || Scratch {
+                cand: Vec::new(),
+                merged: Vec::new(),
+                table: vec![EMPTY; TABLE],
+                used: Vec::new(),
+                comp: Vec::new(),
+                inc: Vec::new(),
+                inc_sited: Vec::new(),
+            },
+            |scr, &i| {
+                let i = i as usize;
                 scr.cand.clear();
                 s.candidates(i, S_IJ, S_JI, &mut scr.cand);
                 t.candidates(i, T_IJ, T_JI, &mut scr.cand);
-                scr.cand.sort_unstable();
+                merge_tags(&mut scr.cand, &mut scr.table, &mut scr.used, &mut scr.merged);
                 scr.comp.clear();
                 scr.inc.clear();
                 scr.inc_sited.clear();
-                let mut c = 0;
-                while c < scr.cand.len() {
-                    // Merge the tags of all entries for the same j.
-                    let j = (scr.cand[c] >> 4) as u32;
-                    let mut tags = 0;
-                    while c < scr.cand.len() && (scr.cand[c] >> 4) as u32 == j {
-                        tags |= scr.cand[c] & 15;
-                        c += 1;
-                    }
+                for &entry in &scr.merged {
+                    let (j, tags) = ((entry >> 4) as u32, entry & 15);
                     if j as usize == i {
                         continue;
                     }
@@ -346,7 +402,12 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
             },
         )
         .collect();
+    let mut selections: Vec<Vec<u64>> = vec![Vec::new(); n];
+    for (&i, sel) in order.iter().zip(in_order) {
+        selections[i as usize] = sel;
+    }
 
+    let t_pass1 = t0.elapsed();
     // Pass 2: keep an edge when both endpoints selected it.
     let rows: Vec<Vec<(u32, bool)>> = (0..n)
         .into_par_iter()
@@ -368,12 +429,13 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     if prof {
         let t_all = t0.elapsed();
         eprintln!(
-            "  graph n={n} k={} l={}: sites {:.2} ms, tree+knn+far {:.2} ms, edges {:.2} ms",
+            "  graph n={n} k={} l={}: sites {:.2} ms, tree+knn+far {:.2} ms, edges {:.2} ms (selection {:.2} ms)",
             params.k,
             params.l,
             t_sites.as_secs_f64() * 1e3,
             (t_nb - t_sites).as_secs_f64() * 1e3,
-            (t_all - t_nb).as_secs_f64() * 1e3
+            (t_all - t_nb).as_secs_f64() * 1e3,
+            (t_pass1 - t_nb).as_secs_f64() * 1e3
         );
     }
     g
@@ -382,6 +444,29 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn merge_tags_matches_a_sorted_merge_on_both_paths() {
+        let mut rng = crate::rng::TestRng::new(17);
+        let mut table = vec![EMPTY; TABLE];
+        let mut used = Vec::new();
+        for trial in 0..200 {
+            // Short lists (the table) and long ones (the sort), few or many distinct j.
+            let len = if trial % 2 == 0 { rng.below(TABLE / 2 + 1) } else { TABLE / 2 + 1 + rng.below(200) };
+            let span = 1 + rng.below(if trial % 3 == 0 { 8 } else { 1 << 20 });
+            let mut cand: Vec<u64> = (0..len).map(|_| ((rng.below(span) as u64) << 4) | (1u64 << rng.below(4))).collect();
+            let mut want: std::collections::BTreeMap<u64, u64> = Default::default();
+            for &c in &cand {
+                *want.entry(c >> 4).or_default() |= c & 15;
+            }
+            let mut merged = Vec::new();
+            merge_tags(&mut cand, &mut table, &mut used, &mut merged);
+            merged.sort_unstable();
+            let want: Vec<u64> = want.into_iter().map(|(j, t)| (j << 4) | t).collect();
+            assert_eq!(merged, want, "trial {trial}");
+            assert!(table.iter().all(|&e| e == EMPTY) && used.is_empty());
+        }
+    }
 
     use crate::rng::TestRng as Rng;
 

@@ -112,8 +112,10 @@ pub fn dist2(a: &Point3, b: &Point3) -> f64 {
     dx * dx + dy * dy + dz * dz
 }
 
-/// Leaf size of [`SiteTree`].
-const LEAF: usize = 32;
+/// Leaf size of [`SiteTree`] (at most 32: a leaf scan keeps its lanes in a `u32` mask). 24 was
+/// the fastest of 12, 16, 24 and 32 on the stress matches of `benches/bench_rmbp.py`.
+const LEAF: usize = 24;
+const _: () = assert!(LEAF <= 32);
 
 /// One kd-tree node: a leaf (`left == u32::MAX`) over `pts[lo..hi]`, or a split at `split` along
 /// `dim` with children `left` (coordinates <= split) and `right` (coordinates >= split).
@@ -132,8 +134,8 @@ struct Node {
 /// A kd-tree over a set of distinct positions, answering "the m nearest *other* positions, in
 /// (squared distance, index) order" exactly, ties included.
 ///
-/// A small purpose-built tree (median splits on the widest axis, leaves of 8 points stored
-/// contiguously): unlike a general-purpose kd-tree it orders candidates by (distance, index)
+/// A small purpose-built tree (splits on the widest axis near the median, leaves of `LEAF`
+/// points stored contiguously): unlike a general-purpose kd-tree it orders candidates by (distance, index)
 /// while searching, so exact distance ties are broken by index without a second query, and it
 /// answers a query into a caller-owned buffer without allocating. A query first scans the leaf
 /// it falls in, then visits every other node whose bounding box is not farther than the current
@@ -183,6 +185,15 @@ impl<'a> SiteTree<'a> {
     /// The `m` nearest positions to `query` other than index `exclude` (pass `u32::MAX` to exclude
     /// nothing), as (squared distance, index), sorted by that pair. Fewer when the tree is smaller.
     pub fn nearest_other(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<(f64, u32)>) {
+        let mut keys = Vec::with_capacity(m);
+        self.nearest_keys(query, exclude, m, &mut keys);
+        out.clear();
+        out.extend(keys.iter().map(|&k| unkey(k)));
+    }
+
+    /// [`SiteTree::nearest_other`] with the answer as [`key`]s (one integer per (d2, index)
+    /// pair, compared in one instruction pair while searching).
+    pub(crate) fn nearest_keys(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {
         out.clear();
         if m == 0 || self.nodes.is_empty() {
             return;
@@ -199,7 +210,7 @@ impl<'a> SiteTree<'a> {
     }
 
     #[inline]
-    fn scan_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
+    fn scan_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
         let nd = &self.nodes[node];
         let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
         // All LEAF lanes at once (the padding makes that safe), in dist2's x, y, z order so the
@@ -210,16 +221,19 @@ impl<'a> SiteTree<'a> {
             let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
             d2[l] = dx * dx + dy * dy + dz * dz;
         }
-        let mut worst = if best.len() == m { best[m - 1].0 } else { f64::INFINITY };
+        let worst = if best.len() == m { unkey(best[m - 1]).0 } else { f64::INFINITY };
+        // The lanes that can enter the list, as a bit mask (branch-free); offer() rejects the ones
+        // that a closer point offered before them has pushed out.
+        let mut mask = 0u32;
         for (l, &d) in d2.iter().enumerate().take(len) {
-            if d <= worst {
-                let id = self.ids[lo + l];
-                if id != exclude {
-                    offer(best, m, d, id);
-                    if best.len() == m {
-                        worst = best[m - 1].0;
-                    }
-                }
+            mask |= ((d <= worst) as u32) << l;
+        }
+        while mask != 0 {
+            let l = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            let id = self.ids[lo + l];
+            if id != exclude {
+                offer(best, m, key(d2[l], id));
             }
         }
     }
@@ -236,7 +250,7 @@ impl<'a> SiteTree<'a> {
         d2
     }
 
-    fn search(&self, node: usize, skip: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<(f64, u32)>) {
+    fn search(&self, node: usize, skip: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
         let nd = &self.nodes[node];
         if nd.left == u32::MAX {
             if node != skip {
@@ -249,32 +263,43 @@ impl<'a> SiteTree<'a> {
         let (first, d1, second, d2) = if da <= db { (a, da, b, db) } else { (b, db, a, da) };
         // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
         // smaller index.
-        if best.len() < m || d1 <= best[best.len() - 1].0 {
+        if best.len() < m || d1 <= unkey(best[best.len() - 1]).0 {
             self.search(first, skip, q, exclude, m, best);
         }
-        if best.len() < m || d2 <= best[best.len() - 1].0 {
+        if best.len() < m || d2 <= unkey(best[best.len() - 1]).0 {
             self.search(second, skip, q, exclude, m, best);
         }
     }
 }
 
-/// Inserts (d2, id) into the ascending list `best` of at most `m` entries.
+/// `(d2, id)` as one integer ordered like the pair (`d2 >= 0`, whose bits order like its value).
 #[inline]
-fn offer(best: &mut Vec<(f64, u32)>, m: usize, d2: f64, id: u32) {
-    let less = |a: (f64, u32), b: (f64, u32)| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1);
+fn key(d2: f64, id: u32) -> u128 {
+    ((d2.to_bits() as u128) << 32) | id as u128
+}
+
+/// The pair back from [`key`].
+#[inline]
+fn unkey(k: u128) -> (f64, u32) {
+    (f64::from_bits((k >> 32) as u64), k as u32)
+}
+
+/// Inserts `k` into the ascending list `best` of at most `m` keys.
+#[inline]
+fn offer(best: &mut Vec<u128>, m: usize, k: u128) {
     if best.len() == m {
-        if !less((d2, id), best[m - 1]) {
+        if k >= best[m - 1] {
             return;
         }
         best.pop();
     }
     let mut pos = best.len();
-    best.push((d2, id));
-    while pos > 0 && less((d2, id), best[pos - 1]) {
+    best.push(k);
+    while pos > 0 && k < best[pos - 1] {
         best[pos] = best[pos - 1];
         pos -= 1;
     }
-    best[pos] = (d2, id);
+    best[pos] = k;
 }
 
 /// Builds the subtree over `ids` (a window of the full id array starting at `base`); returns its
@@ -298,7 +323,10 @@ fn build(positions: &[Point3], ids: &mut [u32], base: usize, nodes: &mut Vec<Nod
     }
     // Split the widest axis at the median.
     let dim = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap();
-    let mid = n / 2;
+    // Near the median, at a multiple of LEAF: leaves come out full (a median split would stop
+    // at LEAF/2..LEAF points, scanning padding lanes and visiting more nodes).
+    let mid = (n / 2).div_ceil(LEAF) * LEAF;
+    let mid = if mid >= n { n / 2 } else { mid };
     ids.select_nth_unstable_by(mid, |&a, &b| positions[a as usize][dim].total_cmp(&positions[b as usize][dim]));
     let split = positions[ids[mid] as usize][dim];
     let (l, r) = ids.split_at_mut(mid);
@@ -323,6 +351,9 @@ pub struct KnnLists {
     pub reverse_offsets: Vec<u32>,
     /// Reverse lists (CSR data), ascending within each site.
     pub reverse: Vec<u32>,
+    /// Every site once, in the kd-tree's leaf order: a spatially coherent order in which to visit
+    /// sites (neighbouring sites come close together).
+    pub order: Vec<u32>,
 }
 
 impl KnnLists {
@@ -354,9 +385,9 @@ fn all_nearest(tree: &SiteTree<'_>, m: usize) -> Vec<u32> {
     }
     let mut by_tree = vec![0u32; s * m];
     by_tree.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
-        tree.nearest_other(&tree.pts[t], tree.ids[t], m, buf);
-        for (slot, &(_, b)) in row.iter_mut().zip(buf.iter()) {
-            *slot = b;
+        tree.nearest_keys(&tree.pts[t], tree.ids[t], m, buf);
+        for (slot, &k) in row.iter_mut().zip(buf.iter()) {
+            *slot = k as u32;
         }
     });
     let mut out = vec![0u32; s * m];
@@ -376,11 +407,11 @@ pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
     let s = tree.len();
     let stride = k.min(s.saturating_sub(1));
     let neighbors = all_nearest(tree, stride);
-    finish_knn(s, stride, neighbors)
+    finish_knn(s, stride, neighbors, tree.ids.clone())
 }
 
 /// [`KnnLists`] from the forward lists (adds the reverse lists).
-fn finish_knn(s: usize, stride: usize, neighbors: Vec<u32>) -> KnnLists {
+fn finish_knn(s: usize, stride: usize, neighbors: Vec<u32>, order: Vec<u32>) -> KnnLists {
     // Reverse lists by counting sort (ascending source order within each target).
     let mut reverse_offsets = vec![0u32; s + 1];
     for &b in &neighbors {
@@ -397,7 +428,7 @@ fn finish_knn(s: usize, stride: usize, neighbors: Vec<u32>) -> KnnLists {
             fill[b as usize] += 1;
         }
     }
-    KnnLists { stride, neighbors, reverse_offsets, reverse }
+    KnnLists { stride, neighbors, reverse_offsets, reverse, order }
 }
 
 /// How [`far_thresholds`] computes `r_l`.
@@ -454,8 +485,8 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
         let mut r2 = vec![0.0; s];
         let mut tie = vec![0u32; s];
         r2.par_iter_mut().zip(tie.par_iter_mut()).enumerate().for_each_init(Vec::new, |buf, (a, (r, t))| {
-            tree.nearest_other(&tree.positions[a], a as u32, l + 1, buf);
-            let (d2, b) = buf[l];
+            tree.nearest_keys(&tree.positions[a], a as u32, l + 1, buf);
+            let (d2, b) = unkey(buf[l]);
             *r = d2;
             *t = b;
         });
@@ -463,11 +494,17 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
     }
     let (in_sample, sample_pos) = far_sample(tree.positions, l, q, seed);
     let sample_tree = SiteTree::new(&sample_pos);
-    let mut r2 = vec![0.0; s];
-    r2.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (a, r)| {
-        sample_tree.nearest_other(&tree.positions[a], in_sample[a], q, buf);
-        *r = buf[q - 1].0;
+    // Queries in the cloud tree's order (consecutive queries touch the same sample leaves), the
+    // answers scattered back to site order.
+    let mut by_tree = vec![0.0; s];
+    by_tree.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, r)| {
+        sample_tree.nearest_keys(&tree.pts[t], in_sample[tree.ids[t] as usize], q, buf);
+        *r = unkey(buf[q - 1]).0;
     });
+    let mut r2 = vec![0.0; s];
+    for (&id, &r) in tree.ids.iter().zip(&by_tree) {
+        r2[id as usize] = r;
+    }
     FarThresholds { r2, tie: vec![u32::MAX; s], exact: false }
 }
 
@@ -496,7 +533,7 @@ fn far_sample(positions: &[Point3], l: usize, q: usize, seed: u64) -> (Vec<u32>,
 
 /// The k-NN lists and far thresholds of one cloud's sites: `knn_lists` and `far_thresholds` on one
 /// [`SiteTree`]. (A voxel-grid search with the same exact answers was 20-30% faster than the
-/// tree with 8-point leaves; with 32-point leaves and a branch-free leaf scan the tree is as fast
+/// tree with 8-point leaves; with full leaves of `LEAF` points and a branch-free leaf scan the tree is as fast
 /// or faster on every input measured, so the grid was removed.)
 pub fn neighborhoods(positions: &[Point3], k: usize, l: usize, method: FarMethod) -> (KnnLists, FarThresholds) {
     let tree = SiteTree::new(positions);
@@ -633,7 +670,7 @@ mod tests {
 
     #[test]
     fn neighborhoods_match_brute_force_on_larger_clouds() {
-        // Clouds of many 32-point leaves, in the shapes that stress a kd-tree.
+        // Clouds of many leaves, in the shapes that stress a kd-tree.
         let mut rng = Rng::new(21);
         for trial in 0..8 {
             let n = 1000 + rng.below(3000);
