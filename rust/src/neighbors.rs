@@ -138,8 +138,9 @@ struct Node {
 /// points stored contiguously): unlike a general-purpose kd-tree it orders candidates by (distance, index)
 /// while searching, so exact distance ties are broken by index without a second query, and it
 /// answers a query into a caller-owned buffer without allocating. A query first scans the leaf
-/// it falls in, then visits every other node whose bounding box is not farther than the current
-/// m-th candidate (`<=`, so tied points are still seen), nearer child first.
+/// it falls in, then climbs towards the root and, at each ancestor, visits the other child's
+/// nodes whose bounding box is not farther than the current m-th candidate (`<=`, so tied points
+/// are still seen), nearer child first.
 pub struct SiteTree<'a> {
     positions: &'a [Point3],
     /// Points in tree (leaf) order.
@@ -150,6 +151,10 @@ pub struct SiteTree<'a> {
     /// leaf scan can always read `LEAF` lanes (branch-free distance loop).
     axes: [Vec<f64>; 3],
     nodes: Vec<Node>,
+    /// `parent[node]` (`u32::MAX` for the root).
+    parent: Vec<u32>,
+    /// `leaf_of[t]`: the leaf holding tree position `t`.
+    leaf_of: Vec<u32>,
 }
 
 impl<'a> SiteTree<'a> {
@@ -169,7 +174,17 @@ impl<'a> SiteTree<'a> {
             v.extend(std::iter::repeat_n(last, LEAF));
             v
         });
-        SiteTree { positions, pts, ids, axes, nodes }
+        let mut parent = vec![u32::MAX; nodes.len()];
+        let mut leaf_of = vec![0u32; n];
+        for (node, nd) in nodes.iter().enumerate() {
+            if nd.left == u32::MAX {
+                leaf_of[nd.lo as usize..nd.hi as usize].fill(node as u32);
+            } else {
+                parent[nd.left as usize] = node as u32;
+                parent[nd.right as usize] = node as u32;
+            }
+        }
+        SiteTree { positions, pts, ids, axes, nodes, parent, leaf_of }
     }
 
     /// Number of positions in the tree.
@@ -198,15 +213,39 @@ impl<'a> SiteTree<'a> {
         if m == 0 || self.nodes.is_empty() {
             return;
         }
-        // Seed with the leaf the query falls in (a tight first radius), then search the rest
-        // with bounding-box pruning, skipping that leaf.
+        // Start at the leaf the query falls in (a tight first radius).
         let mut node = 0usize;
         while self.nodes[node].left != u32::MAX {
             let nd = &self.nodes[node];
             node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
         }
-        self.scan_leaf(node, query, exclude, m, out);
-        self.search(0, node, query, exclude, m, out);
+        self.climb(node, query, exclude, m, out);
+    }
+
+    /// [`SiteTree::nearest_keys`] for the tree's own point at tree position `t`, excluding it
+    /// (its leaf is known: no descent).
+    fn nearest_keys_of(&self, t: usize, m: usize, out: &mut Vec<u128>) {
+        out.clear();
+        if m > 0 {
+            self.climb(self.leaf_of[t] as usize, &self.pts[t], self.ids[t], m, out);
+        }
+    }
+
+    /// Scans `leaf`, then climbs to the root, searching each ancestor's other child: every node
+    /// off that path is in one of those subtrees, and the nearest ones come first.
+    fn climb(&self, leaf: usize, q: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {
+        self.scan_leaf(leaf, q, exclude, m, out);
+        let mut node = leaf;
+        while self.parent[node] != u32::MAX {
+            let up = &self.nodes[self.parent[node] as usize];
+            let other = if up.left as usize == node { up.right } else { up.left } as usize;
+            // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
+            // smaller index.
+            if out.len() < m || self.box_dist2(other, q) <= unkey(out[out.len() - 1]).0 {
+                self.search(other, q, exclude, m, out);
+            }
+            node = self.parent[node] as usize;
+        }
     }
 
     #[inline]
@@ -250,12 +289,10 @@ impl<'a> SiteTree<'a> {
         d2
     }
 
-    fn search(&self, node: usize, skip: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
+    fn search(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
         let nd = &self.nodes[node];
         if nd.left == u32::MAX {
-            if node != skip {
-                self.scan_leaf(node, q, exclude, m, best);
-            }
+            self.scan_leaf(node, q, exclude, m, best);
             return;
         }
         let (a, b) = (nd.left as usize, nd.right as usize);
@@ -264,10 +301,10 @@ impl<'a> SiteTree<'a> {
         // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
         // smaller index.
         if best.len() < m || d1 <= unkey(best[best.len() - 1]).0 {
-            self.search(first, skip, q, exclude, m, best);
+            self.search(first, q, exclude, m, best);
         }
         if best.len() < m || d2 <= unkey(best[best.len() - 1]).0 {
-            self.search(second, skip, q, exclude, m, best);
+            self.search(second, q, exclude, m, best);
         }
     }
 }
@@ -385,7 +422,7 @@ fn all_nearest(tree: &SiteTree<'_>, m: usize) -> Vec<u32> {
     }
     let mut by_tree = vec![0u32; s * m];
     by_tree.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
-        tree.nearest_keys(&tree.pts[t], tree.ids[t], m, buf);
+        tree.nearest_keys_of(t, m, buf);
         for (slot, &k) in row.iter_mut().zip(buf.iter()) {
             *slot = k as u32;
         }
