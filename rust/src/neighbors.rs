@@ -162,12 +162,14 @@ impl<'a> SiteTree<'a> {
     /// them), though repeats only cost time.
     pub fn new(positions: &'a [Point3]) -> SiteTree<'a> {
         let n = positions.len();
-        let mut ids: Vec<u32> = (0..n as u32).collect();
+        // The build partitions (point, id) pairs in place: contiguous moves, not lookups of
+        // positions by id (at 500k those were cache misses).
+        let mut work: Vec<(Point3, u32)> = positions.iter().zip(0u32..).map(|(&p, i)| (p, i)).collect();
         let mut nodes = Vec::with_capacity(2 * n / LEAF + 2);
         if n > 0 {
-            build(positions, &mut ids, 0, &mut nodes);
+            build(&mut work, 0, &mut nodes);
         }
-        let pts: Vec<Point3> = ids.iter().map(|&i| positions[i as usize]).collect();
+        let (pts, ids): (Vec<Point3>, Vec<u32>) = work.into_iter().unzip();
         let axes = std::array::from_fn(|d| {
             let mut v: Vec<f64> = pts.iter().map(|p| p[d]).collect();
             let last = v.last().copied().unwrap_or(0.0);
@@ -339,16 +341,15 @@ fn offer(best: &mut Vec<u128>, m: usize, k: u128) {
     best[pos] = k;
 }
 
-/// Builds the subtree over `ids` (a window of the full id array starting at `base`); returns its
-/// node index.
-fn build(positions: &[Point3], ids: &mut [u32], base: usize, nodes: &mut Vec<Node>) -> u32 {
+/// Builds the subtree over `work` (a window of the full (point, id) array starting at `base`);
+/// returns its node index.
+fn build(work: &mut [(Point3, u32)], base: usize, nodes: &mut Vec<Node>) -> u32 {
     let me = nodes.len() as u32;
-    let n = ids.len();
+    let n = work.len();
     // Bounding box.
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
-    for &i in ids.iter() {
-        let p = &positions[i as usize];
+    for (p, _) in work.iter() {
         for d in 0..3 {
             lo[d] = lo[d].min(p[d]);
             hi[d] = hi[d].max(p[d]);
@@ -358,17 +359,17 @@ fn build(positions: &[Point3], ids: &mut [u32], base: usize, nodes: &mut Vec<Nod
     if n <= LEAF {
         return me;
     }
-    // Split the widest axis at the median.
+    // Split the widest axis near the median, at a multiple of LEAF: leaves come out full (a
+    // median split would stop at LEAF/2..LEAF points, scanning padding lanes and visiting more
+    // nodes).
     let dim = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap();
-    // Near the median, at a multiple of LEAF: leaves come out full (a median split would stop
-    // at LEAF/2..LEAF points, scanning padding lanes and visiting more nodes).
     let mid = (n / 2).div_ceil(LEAF) * LEAF;
     let mid = if mid >= n { n / 2 } else { mid };
-    ids.select_nth_unstable_by(mid, |&a, &b| positions[a as usize][dim].total_cmp(&positions[b as usize][dim]));
-    let split = positions[ids[mid] as usize][dim];
-    let (l, r) = ids.split_at_mut(mid);
-    let left = build(positions, l, base, nodes);
-    let right = build(positions, r, base + mid, nodes);
+    work.select_nth_unstable_by(mid, |a, b| a.0[dim].total_cmp(&b.0[dim]));
+    let split = work[mid].0[dim];
+    let (l, r) = work.split_at_mut(mid);
+    let left = build(l, base, nodes);
+    let right = build(r, base + mid, nodes);
     let nd = &mut nodes[me as usize];
     nd.left = left;
     nd.right = right;
@@ -384,13 +385,17 @@ pub struct KnnLists {
     pub stride: usize,
     /// `neighbors[s * stride .. (s + 1) * stride]`: site `s`'s nearest other sites, by rank.
     pub neighbors: Vec<u32>,
-    /// Reverse lists (CSR offsets): the sites that have `s` in their list.
-    pub reverse_offsets: Vec<u32>,
-    /// Reverse lists (CSR data), ascending within each site.
-    pub reverse: Vec<u32>,
     /// Every site once, in the kd-tree's leaf order: a spatially coherent order in which to visit
     /// sites (neighbouring sites come close together).
     pub order: Vec<u32>,
+    /// `position[s]`: where site `s` is in `order`.
+    position: Vec<u32>,
+    /// Reverse lists, CSR over positions in `order` (so that building them writes near where it
+    /// reads): offsets.
+    reverse_offsets: Vec<u32>,
+    /// Reverse lists (CSR data): for each position, the sites that have that site in their list,
+    /// in `order`.
+    reverse: Vec<u32>,
 }
 
 impl KnnLists {
@@ -400,10 +405,11 @@ impl KnnLists {
         &self.neighbors[s as usize * self.stride..(s as usize + 1) * self.stride]
     }
 
-    /// The sites that have `s` among their k nearest.
+    /// The sites that have `s` among their k nearest (in [`KnnLists::order`]).
     #[inline]
     pub fn reverse_of(&self, s: u32) -> &[u32] {
-        &self.reverse[self.reverse_offsets[s as usize] as usize..self.reverse_offsets[s as usize + 1] as usize]
+        let t = self.position[s as usize] as usize;
+        &self.reverse[self.reverse_offsets[t] as usize..self.reverse_offsets[t + 1] as usize]
     }
 
     /// Whether `rank(a, b) < k`.
@@ -413,59 +419,53 @@ impl KnnLists {
     }
 }
 
-/// For every site, its `m` nearest other sites (rows of `m`, site order). Queries run in tree
-/// order (neighbouring queries touch the same leaves), results are scattered back.
-fn all_nearest(tree: &SiteTree<'_>, m: usize) -> Vec<u32> {
-    let s = tree.len();
-    if m == 0 {
-        return Vec::new();
-    }
-    let mut by_tree = vec![0u32; s * m];
-    by_tree.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
-        tree.nearest_keys_of(t, m, buf);
-        for (slot, &k) in row.iter_mut().zip(buf.iter()) {
-            *slot = k as u32;
-        }
-    });
-    let mut out = vec![0u32; s * m];
-    let mut pos_of = vec![0u32; s];
-    for (t, &id) in tree.ids.iter().enumerate() {
-        pos_of[id as usize] = t as u32;
-    }
-    out.par_chunks_mut(m).enumerate().with_min_len(256).for_each(|(a, row)| {
-        let t = pos_of[a] as usize;
-        row.copy_from_slice(&by_tree[t * m..(t + 1) * m]);
-    });
-    out
-}
-
 /// The k nearest other sites of every site (ranks 0..k), exact with ties broken by index.
+///
+/// Queries run in tree order (neighbouring queries touch the same leaves); the rows are then
+/// scattered to site order, and the reverse lists are built in tree order too: a site's
+/// neighbours sit near it in tree order, so the counting sort's writes stay local (at 500k sites,
+/// building them in site order cost as much as a third of the queries, in cache misses).
 pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
     let s = tree.len();
-    let stride = k.min(s.saturating_sub(1));
-    let neighbors = all_nearest(tree, stride);
-    finish_knn(s, stride, neighbors, tree.ids.clone())
-}
-
-/// [`KnnLists`] from the forward lists (adds the reverse lists).
-fn finish_knn(s: usize, stride: usize, neighbors: Vec<u32>, order: Vec<u32>) -> KnnLists {
-    // Reverse lists by counting sort (ascending source order within each target).
-    let mut reverse_offsets = vec![0u32; s + 1];
-    for &b in &neighbors {
-        reverse_offsets[b as usize + 1] += 1;
+    let m = k.min(s.saturating_sub(1));
+    let mut by_tree = vec![0u32; s * m];
+    if m > 0 {
+        by_tree.par_chunks_mut(m).enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, row)| {
+            tree.nearest_keys_of(t, m, buf);
+            for (slot, &key) in row.iter_mut().zip(buf.iter()) {
+                *slot = key as u32;
+            }
+        });
     }
-    for i in 0..s {
-        reverse_offsets[i + 1] += reverse_offsets[i];
+    let mut position = vec![0u32; s];
+    for (t, &id) in tree.ids.iter().enumerate() {
+        position[id as usize] = t as u32;
+    }
+    let mut neighbors = vec![0u32; s * m];
+    if m > 0 {
+        neighbors.par_chunks_mut(m).enumerate().with_min_len(256).for_each(|(a, row)| {
+            let t = position[a] as usize;
+            row.copy_from_slice(&by_tree[t * m..(t + 1) * m]);
+        });
+    }
+    // Reverse lists by counting sort over tree positions.
+    let mut reverse_offsets = vec![0u32; s + 1];
+    for &b in &by_tree {
+        reverse_offsets[position[b as usize] as usize + 1] += 1;
+    }
+    for t in 0..s {
+        reverse_offsets[t + 1] += reverse_offsets[t];
     }
     let mut fill = reverse_offsets.clone();
-    let mut reverse = vec![0u32; neighbors.len()];
-    for a in 0..s {
-        for &b in &neighbors[a * stride..(a + 1) * stride] {
-            reverse[fill[b as usize] as usize] = a as u32;
-            fill[b as usize] += 1;
+    let mut reverse = vec![0u32; by_tree.len()];
+    for (t, &a) in tree.ids.iter().enumerate() {
+        for &b in &by_tree[t * m..(t + 1) * m] {
+            let p = position[b as usize] as usize;
+            reverse[fill[p] as usize] = a;
+            fill[p] += 1;
         }
     }
-    KnnLists { stride, neighbors, reverse_offsets, reverse, order }
+    KnnLists { stride: m, neighbors, order: tree.ids.clone(), position, reverse_offsets, reverse }
 }
 
 /// How [`far_thresholds`] computes `r_l`.
@@ -630,6 +630,21 @@ mod tests {
                     }
                 }
                 assert_eq!(lists.reverse.len(), lists.neighbors.len());
+                // Each reverse list is exactly the sites that list it.
+                let mut want_rev = vec![Vec::new(); sites.len()];
+                for a in 0..sites.len() {
+                    for &b in lists.of(a as u32) {
+                        want_rev[b as usize].push(a as u32);
+                    }
+                }
+                for (b, want) in want_rev.iter().enumerate() {
+                    let mut got = lists.reverse_of(b as u32).to_vec();
+                    got.sort_unstable();
+                    assert_eq!(&got, want, "trial {trial} k {k} reverse of {b}");
+                }
+                let mut order = lists.order.clone();
+                order.sort_unstable();
+                assert!(order.iter().copied().eq(0..sites.len() as u32));
             }
         }
     }
