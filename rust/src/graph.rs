@@ -196,7 +196,9 @@ fn finish(offsets: Vec<u32>, neighbors: Vec<u32>, compatible: Vec<bool>, far_exa
 
 /// One cloud's neighbourhood structure.
 struct Cloud<'a> {
-    points: &'a [Point3],
+    /// No point repeats: site `k` is match `k` (sites are numbered by first appearance), so the
+    /// site lists name the matches themselves.
+    identity: bool,
     sites: &'a Sites,
     knn: KnnLists,
     far: FarThresholds,
@@ -215,6 +217,13 @@ impl Cloud<'_> {
     /// `near_C(j, i)` (own site or reverse list). The lists say which relation holds, so no
     /// membership test is needed later.
     fn candidates(&self, i: usize, fwd: u64, back: u64, out: &mut Vec<u64>) {
+        if self.identity {
+            // (Saves two scattered reads per entry.)
+            out.push(((i as u64) << 4) | fwd | back);
+            out.extend(self.knn.of(i as u32).iter().map(|&j| ((j as u64) << 4) | fwd));
+            out.extend(self.knn.reverse_of(i as u32).iter().map(|&j| ((j as u64) << 4) | back));
+            return;
+        }
         let a = self.sites.site_of[i];
         out.extend(self.sites.members_of(a).iter().map(|&j| ((j as u64) << 4) | fwd | back));
         for &b in self.knn.of(a) {
@@ -232,27 +241,64 @@ const S_JI: u64 = 2;
 const T_IJ: u64 = 4;
 const T_JI: u64 = 8;
 
+/// What the edge test reads of one match, in one 64-byte record: the candidates of a node are
+/// scattered over the cloud (outliers' neighbours in the other cloud are anywhere), so at 500k
+/// matches each separate array read was its own cache miss.
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct Record {
+    source: Point3,
+    target: Point3,
+    /// `r_l^2` of the match's source site and target site.
+    r2_source: f64,
+    r2_target: f64,
+}
+
+impl Cloud<'_> {
+    /// Whether the far test needs only `r_l^2` (no exact tie rule): then `far(i, j, d2)` is
+    /// `d2 > r2(i) && d2 > r2(j)` (coincident points have `d2 = 0 <= r2`).
+    fn far_by_radius_only(&self) -> bool {
+        self.far.tie.iter().all(|&t| t == u32::MAX)
+    }
+}
+
 /// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
-/// selection key and (incompatible) `j`'s site in the cloud where the pair is close (target sites
-/// tagged with bit 32); `None` unrelated.
+/// selection key and (incompatible, only when `repeated`) `j`'s site in the cloud where the pair
+/// is close (target sites tagged with bit 32); `None` unrelated. `records[i]` holds match `i`'s
+/// points and radii; `radius_only` says, per cloud, whether the records' radii decide the far
+/// test (else the cloud's exact thresholds do).
 #[inline]
-fn relation(s: &Cloud<'_>, t: &Cloud<'_>, mutual: bool, rigid: Option<f64>, i: usize, j: usize, tags: u64) -> Option<(bool, f64, u64)> {
+#[allow(clippy::too_many_arguments)]
+fn relation(
+    s: &Cloud<'_>,
+    t: &Cloud<'_>,
+    records: &[Record],
+    radius_only: (bool, bool),
+    params: &GraphParams,
+    repeated: bool,
+    i: usize,
+    j: usize,
+    tags: u64,
+) -> Option<(bool, f64, u64)> {
     let (s_ij, s_ji, t_ij, t_ji) = (tags & S_IJ != 0, tags & S_JI != 0, tags & T_IJ != 0, tags & T_JI != 0);
-    let ds = dist2(&s.points[i], &s.points[j]);
-    let dt = dist2(&t.points[i], &t.points[j]);
-    let (close_s, close_t, compat) = if mutual {
+    let (ri, rj) = (&records[i], &records[j]);
+    let ds = dist2(&ri.source, &rj.source);
+    let dt = dist2(&ri.target, &rj.target);
+    let (close_s, close_t, compat) = if params.mutual {
         let (cs, ct) = (s_ij && s_ji, t_ij && t_ji);
         (cs, ct, cs && ct)
     } else {
         (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
     };
-    let compat = compat && rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
+    let compat = compat && params.rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
+    let far_t = || if radius_only.1 { dt > ri.r2_target && dt > rj.r2_target } else { t.far(i, j, dt) };
+    let far_s = || if radius_only.0 { ds > ri.r2_source && ds > rj.r2_source } else { s.far(i, j, ds) };
     if compat {
         Some((true, ds + dt, 0))
-    } else if close_s && t.far(i, j, dt) {
-        Some((false, ds, s.sites.site_of[j] as u64))
-    } else if close_t && s.far(i, j, ds) {
-        Some((false, dt, (1 << 32) | t.sites.site_of[j] as u64))
+    } else if close_s && far_t() {
+        Some((false, ds, if repeated { s.sites.site_of[j] as u64 } else { 0 }))
+    } else if close_t && far_s() {
+        Some((false, dt, if repeated { (1 << 32) | t.sites.site_of[j] as u64 } else { 1 << 32 }))
     } else {
         None
     }
@@ -317,8 +363,19 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
     let repeated = ss.len() < n || st.len() < n;
-    let s = Cloud { points: points_source, sites: &ss, knn: knn_s, far: far_s };
-    let t = Cloud { points: points_target, sites: &st, knn: knn_t, far: far_t };
+    let s = Cloud { identity: ss.len() == n, sites: &ss, knn: knn_s, far: far_s };
+    let t = Cloud { identity: st.len() == n, sites: &st, knn: knn_t, far: far_t };
+    let radius_only = (s.far_by_radius_only(), t.far_by_radius_only());
+    let records: Vec<Record> = (0..n)
+        .into_par_iter()
+        .with_min_len(4096)
+        .map(|i| Record {
+            source: points_source[i],
+            target: points_target[i],
+            r2_source: s.far.r2[ss.site_of[i] as usize],
+            r2_target: t.far.r2[st.site_of[i] as usize],
+        })
+        .collect();
 
     // Pass 1: each node's selection, encoded (j << 1) | compatible, ascending.
     struct Scratch {
@@ -362,7 +419,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                     if j as usize == i {
                         continue;
                     }
-                    match relation(&s, &t, params.mutual, params.rigid, i, j as usize, tags) {
+                    match relation(&s, &t, &records, radius_only, params, repeated, i, j as usize, tags) {
                         Some((true, key, _)) => scr.comp.push((key, j)),
                         Some((false, key, site)) => scr.inc_sited.push((site, key, j)),
                         None => {}
