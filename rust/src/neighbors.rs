@@ -55,6 +55,12 @@ impl Sites {
         // Key: the bit patterns with -0.0 folded into 0.0 (x + 0.0 does that), so equal positions
         // (as `==` sees them) get equal keys. NaN is rejected before this is called.
         let key = |p: &Point3| [(p[0] + 0.0).to_bits(), (p[1] + 0.0).to_bits(), (p[2] + 0.0).to_bits()];
+        if !has_repeats(points, key) {
+            // Every point its own site, numbered as the input (what the grouping below gives
+            // then), without the sort.
+            let ids: Vec<u32> = (0..n as u32).collect();
+            return Sites { positions: points.to_vec(), site_of: ids.clone(), member_offsets: (0..=n as u32).collect(), members: ids };
+        }
         // Keys computed once; (key, index) pairs are distinct, so an unstable sort gives the
         // same order as a stable sort by key: each group's first member is its smallest index.
         let mut keyed: Vec<([u64; 3], u32)> = points.iter().enumerate().map(|(i, p)| (key(p), i as u32)).collect();
@@ -101,6 +107,32 @@ impl Sites {
     pub fn members_of(&self, s: u32) -> &[u32] {
         &self.members[self.member_offsets[s as usize] as usize..self.member_offsets[s as usize + 1] as usize]
     }
+}
+
+/// Whether two of `points` have equal `key`s: one pass over an open-addressing table of indices
+/// (at 500k points about a third of the time of the sort that groups them).
+fn has_repeats(points: &[Point3], key: impl Fn(&Point3) -> [u64; 3]) -> bool {
+    let slots = (2 * points.len()).next_power_of_two().max(2);
+    let shift = 64 - slots.trailing_zeros();
+    let mut table = vec![u32::MAX; slots];
+    for (i, p) in points.iter().enumerate() {
+        let k = key(p);
+        let h = (k[0].wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ k[1].rotate_left(21).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ k[2].rotate_left(42))
+            .wrapping_mul(0x1656_67B1_9E37_79F9);
+        let mut slot = (h >> shift) as usize;
+        loop {
+            let at = table[slot];
+            if at == u32::MAX {
+                table[slot] = i as u32;
+                break;
+            }
+            if key(&points[at as usize]) == k {
+                return true;
+            }
+            slot = (slot + 1) & (slots - 1);
+        }
+    }
+    false
 }
 
 /// Squared Euclidean distance, summed in x, y, z order (the kd-tree sums in the same order).
@@ -608,6 +640,24 @@ mod tests {
         assert_eq!(s.members_of(1), &[1, 3]);
         assert_eq!(s.members_of(2), &[4]);
         assert_eq!(s.positions[1], [0.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn sites_without_repeats_are_the_input_and_signed_zeros_repeat() {
+        let mut rng = Rng::new(13);
+        let pts: Vec<Point3> = (0..5000).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        let s = Sites::new(&pts);
+        assert_eq!(s.positions, pts);
+        assert!(s.site_of.iter().copied().eq(0..5000u32));
+        assert!((0..5000u32).all(|a| s.members_of(a) == [a]));
+        // A repeat found only through -0.0 == 0.0, late in the input: grouped.
+        let mut pts = pts;
+        pts.push([-0.0, 0.5, 0.25]);
+        pts.push([0.0, 0.5, 0.25]);
+        let s = Sites::new(&pts);
+        assert_eq!(s.len(), 5001);
+        assert_eq!(s.members_of(5000), &[5000, 5001]);
+        assert_eq!(s.site_of[5001], 5000);
     }
 
     #[test]
