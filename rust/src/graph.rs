@@ -254,26 +254,17 @@ struct Record {
     r2_target: f64,
 }
 
-impl Cloud<'_> {
-    /// Whether the far test needs only `r_l^2` (no exact tie rule): then `far(i, j, d2)` is
-    /// `d2 > r2(i) && d2 > r2(j)` (coincident points have `d2 = 0 <= r2`).
-    fn far_by_radius_only(&self) -> bool {
-        self.far.tie.iter().all(|&t| t == u32::MAX)
-    }
-}
-
 /// Relation between two matches: `Some(true)` compatible, `Some(false)` incompatible, with the
 /// selection key and (incompatible, only when `repeated`) `j`'s site in the cloud where the pair
 /// is close (target sites tagged with bit 32); `None` unrelated. `records[i]` holds match `i`'s
-/// points and radii; `radius_only` says, per cloud, whether the records' radii decide the far
-/// test (else the cloud's exact thresholds do).
+/// points and radii, which decide the far test where the cloud's thresholds are radii only
+/// ([`FarThresholds::radius_only`]); exact thresholds with their tie rule decide it otherwise.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn relation(
     s: &Cloud<'_>,
     t: &Cloud<'_>,
     records: &[Record],
-    radius_only: (bool, bool),
     params: &GraphParams,
     repeated: bool,
     i: usize,
@@ -291,8 +282,8 @@ fn relation(
         (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
     };
     let compat = compat && params.rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
-    let far_t = || if radius_only.1 { dt > ri.r2_target && dt > rj.r2_target } else { t.far(i, j, dt) };
-    let far_s = || if radius_only.0 { ds > ri.r2_source && ds > rj.r2_source } else { s.far(i, j, ds) };
+    let far_t = || if t.far.radius_only { dt > ri.r2_target && dt > rj.r2_target } else { t.far(i, j, dt) };
+    let far_s = || if s.far.radius_only { ds > ri.r2_source && ds > rj.r2_source } else { s.far(i, j, ds) };
     if compat {
         Some((true, ds + dt, 0))
     } else if close_s && far_t() {
@@ -362,10 +353,9 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
     let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
-    let repeated = ss.len() < n || st.len() < n;
     let s = Cloud { identity: ss.len() == n, sites: &ss, knn: knn_s, far: far_s };
     let t = Cloud { identity: st.len() == n, sites: &st, knn: knn_t, far: far_t };
-    let radius_only = (s.far_by_radius_only(), t.far_by_radius_only());
+    let repeated = !(s.identity && t.identity);
     let records: Vec<Record> = (0..n)
         .into_par_iter()
         .with_min_len(4096)
@@ -419,7 +409,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                     if j as usize == i {
                         continue;
                     }
-                    match relation(&s, &t, &records, radius_only, params, repeated, i, j as usize, tags) {
+                    match relation(&s, &t, &records, params, repeated, i, j as usize, tags) {
                         Some((true, key, _)) => scr.comp.push((key, j)),
                         Some((false, key, site)) => scr.inc_sited.push((site, key, j)),
                         None => {}

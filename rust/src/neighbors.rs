@@ -526,6 +526,10 @@ pub struct FarThresholds {
     pub tie: Vec<u32>,
     /// Whether the thresholds are exact.
     pub exact: bool,
+    /// Whether `tie` is all `u32::MAX` (estimated thresholds, or nothing is ever far): then
+    /// `rank(a, b) > l` and `rank(b, a) > l` together read `d2 > r2[a] && d2 > r2[b]`, which
+    /// needs neither site index (coincident points have `d2 = 0`, never above a radius).
+    pub radius_only: bool,
 }
 
 impl FarThresholds {
@@ -544,7 +548,7 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
     let s = tree.len();
     if l + 2 > s {
         // rank(a, b) <= S - 2 always, so nothing is ever farther than rank l.
-        return FarThresholds { r2: vec![f64::INFINITY; s], tie: vec![u32::MAX; s], exact: true };
+        return FarThresholds { r2: vec![f64::INFINITY; s], tie: vec![u32::MAX; s], exact: true, radius_only: true };
     }
     let (q, exact_below, seed) = match method {
         FarMethod::Exact => (usize::MAX, usize::MAX, 0),
@@ -559,7 +563,7 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
             *r = d2;
             *t = b;
         });
-        return FarThresholds { r2, tie, exact: true };
+        return FarThresholds { r2, tie, exact: true, radius_only: false };
     }
     let (in_sample, sample_pos) = far_sample(tree.positions, l, q, seed);
     let sample_tree = SiteTree::new(&sample_pos);
@@ -574,7 +578,7 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
     for (&id, &r) in tree.ids.iter().zip(&by_tree) {
         r2[id as usize] = r;
     }
-    FarThresholds { r2, tie: vec![u32::MAX; s], exact: false }
+    FarThresholds { r2, tie: vec![u32::MAX; s], exact: false, radius_only: true }
 }
 
 /// The seeded subsample of [`far_thresholds`]: `in_sample[a]` (position of site `a` in the sample,
