@@ -7,7 +7,9 @@ outliers in the bounding boxes (the stress protocol). Each size runs in a fresh 
 its peak resident memory (ru_maxrss) is its own; the memory of the inputs and of the Python
 process before the call is subtracted. Reference in the same run: Open3D's k-NN search
 (open3d.core.nns, k = 10) over the same points of both clouds, the cheapest ingredient any such filter
-needs. Targets (issue 2): 5k in <= 10 ms; growth linear in N; 500k within 2 s and 1 GiB.
+needs; and one round of the paper's RMBP (`RMBPConfig(cascade=False)`: one graph, one BP, the
+paper's k and caps) on the same matches, the floor of the method itself without this library's
+cascade. Targets (issue 2): 5k in <= 10 ms; growth linear in N; 500k within 2 s and 1 GiB.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _machine import describe  # noqa: E402
 
 CHILD = r"""
-import json, resource, sys, time
+import dataclasses, json, resource, sys, time
 import numpy as np
 import rmbp_rs
 from rmbp_rs.demo import synthetic_room, rotation_about
@@ -41,6 +43,10 @@ for _ in range(repeats):
     start = time.perf_counter(); r = rmbp_rs.rmbp(ps, pt); times.append(time.perf_counter() - start)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 q = match_quality(r.inliers, m.is_inlier[:size])
+one_round = dataclasses.replace(rmbp_rs.RMBPConfig(), cascade=False)
+single = []
+for _ in range(repeats):
+    start = time.perf_counter(); rmbp_rs.rmbp(ps, pt, config=one_round); single.append(time.perf_counter() - start)
 import open3d.core as o3c
 ref = []
 for _ in range(max(1, repeats // 3)):
@@ -52,7 +58,7 @@ for _ in range(max(1, repeats // 3)):
         search.knn_search(points, 10)
     ref.append(time.perf_counter() - start)
 print(json.dumps({"n": size, "seconds": sorted(times)[len(times) // 2], "peak_extra_mib": (peak - before) / 1024,
-    "reference_seconds": sorted(ref)[len(ref) // 2], "ip": q.inlier_precision, "ir": q.inlier_recall,
+    "reference_seconds": sorted(ref)[len(ref) // 2], "one_round_seconds": sorted(single)[len(single) // 2], "ip": q.inlier_precision, "ir": q.inlier_recall,
     "iterations": r.iterations, "compatible": r.num_compatible, "incompatible": r.num_incompatible}))
 """
 
@@ -68,16 +74,17 @@ def main() -> None:
         repeats = 21 if size <= 5000 else (5 if size <= 50000 else 3)
         out = subprocess.run([sys.executable, "-c", CHILD, str(size), str(repeats)], capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print(f"{'N':>8} {'rmbp ms':>10} {'us/match':>9} {'peak MiB':>9} {'kNN ref ms':>11} {'rmbp/ref':>9} {'IP':>6} {'IR':>6}")
+    print(f"{'N':>8} {'rmbp ms':>10} {'us/match':>9} {'peak MiB':>9} {'kNN ref ms':>11} {'rmbp/ref':>9} {'1 round ms':>11} {'IP':>6} {'IR':>6}")
     for row in rows:
         print(
             f"{row['n']:>8} {row['seconds'] * 1e3:>10.2f} {row['seconds'] / row['n'] * 1e6:>9.3f} {row['peak_extra_mib']:>9.1f} "
-            f"{row['reference_seconds'] * 1e3:>11.2f} {row['seconds'] / row['reference_seconds']:>9.2f} {row['ip']:>6.3f} {row['ir']:>6.3f}"
+            f"{row['reference_seconds'] * 1e3:>11.2f} {row['seconds'] / row['reference_seconds']:>9.2f} {row['one_round_seconds'] * 1e3:>11.2f} {row['ip']:>6.3f} {row['ir']:>6.3f}"
         )
     by_n = {row["n"]: row for row in rows}
     if 5000 in by_n:
         ms = by_n[5000]["seconds"] * 1e3
-        print(f"target 5k <= 10 ms: {ms:.2f} ms -> {'met' if ms <= 10 else 'NOT met'}")
+        print(f"target 5k <= 10 ms: {ms:.2f} ms -> {'met' if ms <= 10 else 'NOT met'} "
+              f"(one round without the cascade: {by_n[5000]['one_round_seconds'] * 1e3:.2f} ms)")
     if 500000 in by_n:
         row = by_n[500000]
         print(f"target 500k <= 2 s and <= 1 GiB: {row['seconds']:.2f} s, {row['peak_extra_mib']:.0f} MiB -> "
