@@ -16,49 +16,43 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _machine import describe  # noqa: E402
 
 CHILD = r"""
-import dataclasses, json, resource, sys, time
+import dataclasses, json, resource, sys
 import numpy as np
 import rmbp_rs
 from rmbp_rs.demo import synthetic_room, rotation_about
 from rmbp_rs.stress import stress_matches, transform_points, match_quality
 size, repeats = int(sys.argv[1]), int(sys.argv[2])
+sys.path.insert(0, sys.argv[3])
+from _machine import timed
 room = synthetic_room(0, density=4000.0)
 T = np.eye(4); T[:3, :3] = rotation_about(np.array([0.2, 1.0, 0.5]), 30.0); T[:3, 3] = [0.4, -0.3, 0.2]
 true = max(2, size // 100)
 m = stress_matches(room, transform_points(T, room), T, inlier_ratio=true / size, num_inliers=true, seed=1)
 ps, pt = m.points_source[:size], m.points_target[:size]
 before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-times = []
-for _ in range(repeats):
-    start = time.perf_counter(); r = rmbp_rs.rmbp(ps, pt); times.append(time.perf_counter() - start)
+seconds, r = timed(lambda: rmbp_rs.rmbp(ps, pt), repeats)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 q = match_quality(r.inliers, m.is_inlier[:size])
 one_round = dataclasses.replace(rmbp_rs.RMBPConfig(), cascade=False)
-single = []
-for _ in range(repeats):
-    start = time.perf_counter(); rmbp_rs.rmbp(ps, pt, config=one_round); single.append(time.perf_counter() - start)
+one_round_seconds, _ = timed(lambda: rmbp_rs.rmbp(ps, pt, config=one_round), repeats)
 import open3d.core as o3c
-ref = []
-for _ in range(max(1, repeats // 3)):
-    start = time.perf_counter()
+def knn_pass():
     for cloud in (ps, pt):
         points = o3c.Tensor(np.ascontiguousarray(cloud))
         search = o3c.nns.NearestNeighborSearch(points)
         search.knn_index()
         search.knn_search(points, 10)
-    ref.append(time.perf_counter() - start)
-print(json.dumps({"n": size, "seconds": sorted(times)[len(times) // 2], "peak_extra_mib": (peak - before) / 1024,
-    "reference_seconds": sorted(ref)[len(ref) // 2], "one_round_seconds": sorted(single)[len(single) // 2], "ip": q.inlier_precision, "ir": q.inlier_recall,
+reference_seconds, _ = timed(knn_pass, max(1, repeats // 3))
+print(json.dumps({"n": size, "seconds": seconds, "peak_extra_mib": (peak - before) / 1024,
+    "reference_seconds": reference_seconds, "one_round_seconds": one_round_seconds, "ip": q.inlier_precision, "ir": q.inlier_recall,
     "iterations": r.iterations, "compatible": r.num_compatible, "incompatible": r.num_incompatible}))
 """
 
@@ -72,7 +66,7 @@ def main() -> None:
     rows = []
     for size in args.sizes:
         repeats = 21 if size <= 5000 else (5 if size <= 50000 else 3)
-        out = subprocess.run([sys.executable, "-c", CHILD, str(size), str(repeats)], capture_output=True, text=True, check=True)
+        out = subprocess.run([sys.executable, "-c", CHILD, str(size), str(repeats), str(Path(__file__).parent)], capture_output=True, text=True, check=True)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
     print(f"{'N':>8} {'rmbp ms':>10} {'us/match':>9} {'peak MiB':>9} {'kNN ref ms':>11} {'rmbp/ref':>9} {'1 round ms':>11} {'IP':>6} {'IR':>6}")
     for row in rows:
