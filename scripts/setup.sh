@@ -35,7 +35,9 @@ if [ ! -x "$PY" ]; then
 fi
 # Pinned lower bounds only; pip's cache keeps reinstalls cheap.
 stamp=".venv/.rmbp-requirements"
-requirements="numpy>=2 pytest>=8 mypy>=1.10 maturin>=1.7,<2 faiss-cpu>=1.8 open3d-cpu>=0.18 matplotlib>=3.7"
+# The harness's peers (kiss-matcher, ray) are installed too: `rmbp bench` runs every peer that
+# installs, and the test suite checks the Ray backend against the process pool.
+requirements="numpy>=2 pytest>=8 mypy>=1.10 maturin>=1.7,<2 faiss-cpu>=1.8 open3d-cpu>=0.18 matplotlib>=3.7 kiss-matcher>=1.0 ray>=2.9 hypothesis>=6"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$requirements" ]; then
     say "installing Python packages into .venv"
     "$PY" -m pip install -q --upgrade pip

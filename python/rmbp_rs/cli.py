@@ -5,6 +5,8 @@
     rmbp filter MATCH_FILE [-o OUT] [--belief-threshold T] [--json]
     rmbp register SOURCE TARGET [...]            (see `rmbp register --help`)
     rmbp fragments SEQUENCE_DIR OUT_DIR [--frames-per-fragment 50]
+    rmbp bench SUITE [--data DIR ...] [--out DIR] ...  (see `rmbp bench --help`)
+    rmbp bench report DIR
 
 `filter` reads the authors' match-file format (first line N, then `x1 y1 z1 x2 y2 z2 prior`),
 runs RMBP and writes the kept matches in the same format with the belief as last column, as the
@@ -64,6 +66,10 @@ def _parser() -> argparse.ArgumentParser:
     from rmbp_rs.pipeline import add_register_command
 
     add_register_command(commands)
+
+    from rmbp_rs.bench.cli import add_bench_command
+
+    add_bench_command(commands)
 
     frag = commands.add_parser("fragments", help="fuse an RGB-D sequence into fragments (TSDF)")
     frag.add_argument("sequence_dir", type=Path, help="folder in the 3DMatch / 7-Scenes layout")
@@ -187,13 +193,15 @@ def _filter(args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `rmbp` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(argv)
+    args.argv = argv
     try:
         if args.command == "demo":
             return _demo(args)
         if args.command == "fragments":
             return _fragments(args)
-        if args.command == "register":
+        if args.command in ("register", "bench"):
             return int(args.handler(args))
         return _filter(args)
     except InvalidInputError as exc:

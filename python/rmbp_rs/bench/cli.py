@@ -1,0 +1,163 @@
+"""`rmbp bench SUITE ...` and `rmbp bench report DIR`: parsing and printing only; the work is in
+`rmbp_rs.bench.runner` and `rmbp_rs.bench.report`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from rmbp_rs._core import InvalidInputError
+
+__all__ = ["add_bench_command", "run_bench"]
+
+
+def _methods(text: str) -> list[str]:
+    names = [name.strip() for name in text.split(",") if name.strip()]
+    if not names:
+        raise argparse.ArgumentTypeError(f"expected method names separated by commas, got {text!r}")
+    return names
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}")
+    return value
+
+
+def add_bench_command(subparsers: Any) -> argparse.ArgumentParser:
+    from rmbp_rs.bench.cases import DEFAULT_DATA
+    from rmbp_rs.bench.runner import default_workers
+    from rmbp_rs.bench.suites import SUITES
+
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "bench",
+        help="the evaluation harness: registration, correspondences, outliers, speed, descriptors",
+        description="Runs a benchmark suite ('all' for every suite) on real data and writes OUT/results.jsonl "
+        "(one row per case and method, appended as each finishes; a rerun skips finished rows), OUT/report.md and "
+        "OUT/plots/. `rmbp bench report DIR` rebuilds the report from DIR's results alone.",
+    )
+    parser.add_argument("suite", choices=(*SUITES, "all", "report"), help="the suite to run, or 'report'")
+    parser.add_argument("report_dir", nargs="?", default=None, help="with 'report': the results folder")
+    parser.add_argument(
+        "--data",
+        action="append",
+        default=None,
+        metavar="DIR[:A:B]",
+        help="an RGB-D sequence folder with frames A..B-1 (cut into 50-frame fragments), or a 3DMatch folder "
+        f"(cloud_bin_*.ply + gt.log); repeatable (default: {' and '.join(DEFAULT_DATA)} under the data root)",
+    )
+    parser.add_argument("--data-root", default=None, help="where bare --data names are looked up (default $RMBP_DATA, else ../shared/data)")
+    parser.add_argument("--out", default="bench-results", help="results folder (default bench-results)")
+    parser.add_argument("--methods", type=_methods, default=None, help="comma-separated methods of the suite (default all)")
+    parser.add_argument("--workers", type=_positive_int, default=default_workers(), help="parallel cases (default: the core count)")
+    parser.add_argument("--backend", choices=("pool", "ray"), default="pool", help="process pool (default) or Ray tasks")
+    parser.add_argument("--address", default=None, help="with --backend ray: the cluster address (default: a local Ray instance)")
+    parser.add_argument("--quick", action="store_true", help="each suite on a small subset (a few minutes)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the outlier sets (default 0)")
+    parser.add_argument("--voxel-size", type=float, default=0.05, help="downsampling voxel in metres (default 0.05)")
+    parser.add_argument("--corr", action="append", default=[], metavar="FILE", help="correspondences suite: rows x1 y1 z1 x2 y2 z2 (repeatable)")
+    parser.add_argument("--gt", action="append", default=[], metavar="FILE", help="the 4x4 T mapping the first cloud into the second, one per --corr")
+    parser.add_argument("--write-match-files", default=None, metavar="DIR", help="outliers suite: write every set in the authors' match-file format")
+    parser.add_argument("--allow-training-frames", action="store_true", help="allow 7-Scenes redkitchen frames 0-599 (MVDesc training data)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.set_defaults(handler=run_bench)
+    return parser
+
+
+def _data_root(given: str | None) -> Path:
+    if given:
+        return Path(given)
+    if os.environ.get("RMBP_DATA"):
+        return Path(os.environ["RMBP_DATA"])
+    for candidate in (Path.cwd() / ".." / "shared" / "data", Path(__file__).resolve().parents[3] / ".." / "shared" / "data"):
+        if candidate.is_dir():
+            return candidate.resolve()
+    return Path("../shared/data")
+
+
+def run_bench(args: argparse.Namespace) -> int:
+    from rmbp_rs.bench.cases import DEFAULT_DATA, discover_pairs, load_prepared, prepare_pair, training_frames_used
+    from rmbp_rs.bench.report import build_report
+    from rmbp_rs.bench.runner import execute, machine, plan
+    from rmbp_rs.bench.suites import SUITES
+
+    if args.suite == "report":
+        if args.report_dir is None:
+            raise InvalidInputError("DIR: `rmbp bench report DIR` needs the results folder")
+        print(f"report: {build_report(args.report_dir)}")
+        return 0
+    if args.report_dir is not None:
+        raise InvalidInputError(f"{args.report_dir!r}: only `rmbp bench report` takes a folder argument; use --out")
+    if len(args.corr) != len(args.gt):
+        raise InvalidInputError(f"--gt: expected one --gt per --corr, got {len(args.corr)} --corr and {len(args.gt)} --gt")
+    for flag, paths in (("--corr", args.corr), ("--gt", args.gt)):
+        for path in paths:
+            if not Path(path).is_file():
+                raise InvalidInputError(f"{flag}: no such file {path!r}")
+    if not (args.voxel_size > 0):
+        raise InvalidInputError(f"--voxel-size: expected a positive number, got {args.voxel_size!r}")
+    suites = list(SUITES) if args.suite == "all" else [args.suite]
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # Only the correspondence files were asked for: no pairs to prepare.
+    files_only = args.data is None and bool(args.corr) and suites == ["correspondences"]
+    needs_pairs = any(s != "speed" for s in suites) and not files_only
+    prepared: list[tuple[Any, Path]] = []
+    true_counts: dict[str, int] = {}
+    if needs_pairs:
+        specs = tuple(args.data) if args.data else DEFAULT_DATA
+        root = _data_root(args.data_root)
+        training = training_frames_used(specs, data_root=root)
+        if training is not None and not args.allow_training_frames:
+            raise InvalidInputError(
+                f"--data: {training!r} reads 7-Scenes redkitchen frames 0-599, reserved as MVDesc training data; "
+                "evaluate on frames 600-999 (or pass --allow-training-frames for a figure that is not a result)"
+            )
+        pairs = discover_pairs(specs, data_root=root)
+        if not pairs:
+            raise InvalidInputError(f"--data: {list(specs)} hold no pair with ground-truth overlap above 10%")
+        for number, pair in enumerate(pairs, start=1):
+            if not args.quiet:
+                print(f"[prepare {number}/{len(pairs)}] {pair.name} ({pair.split}, overlap {pair.overlap:.2f})", file=sys.stderr, flush=True)
+            path = prepare_pair(pair, out, voxel_size=args.voxel_size)
+            prepared.append((pair, path))
+            if "outliers" in suites:
+                true_counts[pair.name] = int(load_prepared(path).is_true.sum())
+    tasks = []
+    for suite in suites:
+        tasks += plan(
+            suite,
+            prepared,
+            methods=args.methods if args.suite != "all" else None,
+            quick=args.quick,
+            corr_files=list(zip(args.corr, args.gt)),
+            seed=args.seed,
+            match_files=args.write_match_files,
+            true_counts=true_counts,
+        )
+    run = {
+        "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "command": "rmbp " + " ".join(shlex.quote(a) for a in getattr(args, "argv", ["bench", args.suite])),
+        "suites": suites,
+        "workers": args.workers,
+        "backend": args.backend,
+        "quick": args.quick,
+        "machine": machine(),
+    }
+    with (out / "runs.jsonl").open("a", encoding="utf-8") as stream:
+        stream.write(json.dumps(run) + "\n")
+    rows = execute(tasks, out, workers=args.workers, backend=args.backend, address=args.address, progress=not args.quiet)
+    report = build_report(out)
+    failed = sum(1 for row in rows if row.get("error"))
+    print(f"rmbp bench: {len(rows)} new rows ({failed} with an error), {len(tasks) - len(rows)} already done; report: {report}")
+    return 0

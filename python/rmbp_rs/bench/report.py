@@ -1,0 +1,416 @@
+"""`OUT/report.md` and `OUT/plots/*.png`, rebuilt from `OUT/results.jsonl` and `OUT/runs.jsonl`
+alone: every figure in the report is a row the harness measured."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from rmbp_rs.bench.runner import read_rows
+from rmbp_rs.bench.suites import RECALL_RE_DEG, RECALL_RMSE, RECALL_TE_M
+
+__all__ = ["build_report"]
+
+
+def _median(values: Iterable[Any]) -> float | None:
+    clean = [float(v) for v in values if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+    return float(np.median(clean)) if clean else None
+
+
+def _mean(values: Iterable[Any]) -> float | None:
+    clean = [float(v) for v in values if isinstance(v, (int, float)) and math.isfinite(float(v))]
+    return float(np.mean(clean)) if clean else None
+
+
+def _whole(value: float | None) -> int | None:
+    """A median count, rounded for the table (medians of an even number of counts end in .5)."""
+    return None if value is None else int(round(value))
+
+
+def _fmt(value: Any, digits: int = 3) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            return "-"
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def _table(header: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_fmt(v) if not isinstance(v, str) else v for v in row) + " |" for row in rows]
+    return lines + [""]
+
+
+def _by(rows: list[dict[str, Any]], *keys: str) -> dict[tuple[Any, ...], list[dict[str, Any]]]:
+    groups: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
+    for row in rows:
+        groups[tuple(row.get(k) for k in keys)].append(row)
+    return groups
+
+
+def _ordered_methods(rows: list[dict[str, Any]]) -> list[str]:
+    seen: dict[str, None] = {}
+    for row in rows:
+        seen.setdefault(row["method"], None)
+    return list(seen)
+
+
+def _errors(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per (method, distinct error): what could not run, and why."""
+    seen: dict[tuple[str, str], int] = defaultdict(int)
+    for row in rows:
+        if row.get("error"):
+            seen[(row["method"], str(row["error"]).splitlines()[0])] += 1
+    return [f"- `{method}` ({count} case{'s' if count > 1 else ''}): {error}" for (method, error), count in sorted(seen.items())]
+
+
+def _plt() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig: Any, out_dir: Path, name: str) -> str:
+    folder = out_dir / "plots"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / name
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    _plt().close(fig)
+    return f"plots/{name}"
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def _registration(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Registration (3DMatch protocol)",
+        "",
+        f"Success: RMSE of ground-truth correspondences under the estimate < {RECALL_RMSE} m (3DMatch); "
+        f"also RE < {RECALL_RE_DEG:g} deg and TE < {RECALL_TE_M} m (the later papers' convention). "
+        "Verdict precision: of the results a method reported as converged, the fraction that are right (RMSE test). "
+        "Median RE / TE over the successes. Time per pair excludes the shared features (downsampling, keypoints, FPFH), "
+        "which every method but KISS-Matcher takes as given.",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    methods = _ordered_methods(rows)
+    recall_by_split: dict[str, dict[str, float]] = defaultdict(dict)
+    for split in ("3DMatch", "3DLoMatch"):
+        split_rows = [r for r in ok if r.get("split") == split]
+        if not split_rows:
+            continue
+        pairs = len({r["case"] for r in split_rows})
+        lines += [f"### {split} split ({'overlap > 30%' if split == '3DMatch' else 'overlap 10-30%'}), {pairs} pairs", ""]
+        table = []
+        for method in methods:
+            mine = [r for r in split_rows if r["method"] == method]
+            if not mine:
+                continue
+            successes = [r for r in mine if r["success"]]
+            converged = [r for r in mine if r["converged"]]
+            verdict = sum(r["success"] for r in converged) / len(converged) if converged else None
+            recall = len(successes) / len(mine)
+            recall_by_split[split][method] = recall
+            table.append(
+                [
+                    method,
+                    f"{len(successes)}/{len(mine)}",
+                    recall,
+                    sum(r.get("success_re_te", False) for r in mine) / len(mine),
+                    _median(r["rotation_error_deg"] for r in successes),
+                    _median(r["translation_error_m"] for r in successes),
+                    f"{sum(r['success'] for r in converged)}/{len(converged)}",
+                    verdict,
+                    _median(r["seconds"] for r in mine),
+                ]
+            )
+        lines += _table(
+            ["method", "registered", "recall (RMSE)", "recall (RE/TE)", "median RE deg", "median TE m", "right / converged", "verdict precision", "median s/pair"],
+            table,
+        )
+    # Per descriptor: feature-match recall and inlier ratio of the putative set (from our rows).
+    descriptor_rows = [r for r in ok if r["method"] == "ours"]
+    if descriptor_rows:
+        lines += ["### The putative (mutual FPFH) matches every method starts from", ""]
+        table = []
+        for split in ("3DMatch", "3DLoMatch"):
+            mine = [r for r in descriptor_rows if r.get("split") == split]
+            if mine:
+                ratios = [r["input_inlier_ratio"] or 0.0 for r in mine]
+                table.append([split, len(mine), sum(x > 0.05 for x in ratios) / len(mine), _mean(ratios), _median(ratios), _whole(_median(r["num_input"] for r in mine))])
+        lines += _table(["split", "pairs", "feature-match recall (IR > 5%)", "mean inlier ratio", "median inlier ratio", "median putative"], table)
+    if recall_by_split:
+        plt = _plt()
+        fig, ax = plt.subplots(figsize=(9, 3.6))
+        splits = list(recall_by_split)
+        width = 0.8 / max(1, len(splits))
+        for s, split in enumerate(splits):
+            names = [m for m in methods if m in recall_by_split[split]]
+            x = np.array([methods.index(m) for m in names], dtype=float)
+            ax.bar(x + s * width, [recall_by_split[split][m] for m in names], width, label=split)
+        ax.set_xticks(np.arange(len(methods)) + width * (len(splits) - 1) / 2)
+        ax.set_xticklabels(methods, rotation=30, ha="right")
+        ax.set_ylabel("registration recall (RMSE < 0.2 m)")
+        ax.set_ylim(0, 1.05)
+        ax.legend()
+        lines += [f"![registration recall]({_save(fig, out_dir, 'registration_recall.png')})", ""]
+    return lines
+
+
+def _correspondences(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Correspondences (filter quality on real correspondence sets)",
+        "",
+        "Inputs: the mutual FPFH matches of every registration pair, labelled true within 0.1 m under the "
+        "ground truth, and any `--corr/--gt` files. IP / IR / F1 of each method's kept set (a method that keeps "
+        "nothing counts IP 0); success (RE < 15 deg and TE < 0.3 m) after that method's own solve: the engine's "
+        "RANSAC on the kept matches for the filters, the method's own pose for the solvers (whose kept set is that "
+        "pose's inliers).",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    methods = _ordered_methods(rows)
+    table = []
+    for method in methods:
+        mine = [r for r in ok if r["method"] == method]
+        if not mine:
+            continue
+        table.append(
+            [
+                method,
+                len(mine),
+                _whole(_median(r["num_kept"] for r in mine)),
+                _median(r["inlier_precision"] or 0.0 for r in mine),
+                _median(r["inlier_recall"] for r in mine),
+                _median(r["f1"] or 0.0 for r in mine),
+                f"{sum(r['success'] for r in mine)}/{len(mine)}",
+                _median(r["rotation_error_deg"] for r in mine if r["success"]),
+                _median(r["seconds"] for r in mine),
+                sum(r["seconds"] or 0.0 for r in mine),
+            ]
+        )
+    lines += _table(["method", "sets", "median kept", "median IP", "median IR", "median F1", "success", "median RE deg (succ.)", "median s", "total s"], table)
+    files = sorted({r["case"] for r in ok if str(r["case"]).startswith("file:")})
+    for case in files:
+        lines += [f"### {case}", ""]
+        mine = [r for r in ok if r["case"] == case]
+        first = mine[0]
+        lines += [f"{first['num_input']} correspondences, {first['input_inlier_ratio']:.3f} true at {first.get('distance', 0.1):g}.", ""]
+        lines += _table(
+            ["method", "kept", "IP", "IR", "F1", "RE deg", "TE m", "success", "s"],
+            [[r["method"], r["num_kept"], r["inlier_precision"], r["inlier_recall"], r["f1"], r["rotation_error_deg"], r["translation_error_m"], r["success"], r["seconds"]] for r in mine],
+        )
+    if ok:
+        plt = _plt()
+        fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
+        for method in methods:
+            mine = [r for r in ok if r["method"] == method]
+            if not mine:
+                continue
+            left.scatter([r["inlier_recall"] or 0.0 for r in mine], [r["inlier_precision"] or 0.0 for r in mine], s=12, label=method, alpha=0.7)
+            ratios = np.array([r["input_inlier_ratio"] for r in mine])
+            success = np.array([bool(r["success"]) for r in mine])
+            edges = np.quantile(ratios, np.linspace(0, 1, 6)) if len(ratios) >= 5 else np.array([ratios.min(), ratios.max() + 1e-9])
+            centres, rates = [], []
+            for lo, hi in zip(edges[:-1], edges[1:]):
+                inside = (ratios >= lo) & (ratios <= hi)
+                if inside.any():
+                    centres.append(float(np.median(ratios[inside])))
+                    rates.append(float(success[inside].mean()))
+            right.plot(centres, rates, marker="o", label=method)
+        left.set_xlabel("inlier recall")
+        left.set_ylabel("inlier precision")
+        left.set_xlim(-0.02, 1.02)
+        left.set_ylim(-0.02, 1.02)
+        left.legend(fontsize=7)
+        right.set_xscale("log")
+        right.set_xlabel("input inlier ratio (quintile bins)")
+        right.set_ylabel("success rate")
+        right.set_ylim(-0.02, 1.05)
+        lines += [f"![IP against IR; success against input inlier ratio]({_save(fig, out_dir, 'correspondences.png')})", ""]
+    return lines
+
+
+def _outliers(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Outliers (the paper's section 5.2, with real localisation noise)",
+        "",
+        "True matches: up to 150 of a real pair's FPFH matches that lie within 0.1 m under the ground truth (their "
+        "real noise kept), plus outliers for each inlier ratio: `uniform` in the true matches' bounding boxes (the "
+        "paper), `structured` the descriptor's own wrong matches. Means over the pairs; median point distance: of the "
+        "true matches' source points under the RANSAC pose on the kept matches against the truth.",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    methods = _ordered_methods(rows)
+    pairs = sorted({r["pair"] for r in ok})
+    if pairs:
+        lines += ["Pairs: " + ", ".join(f"`{p}`" for p in pairs), ""]
+    metrics = [("inlier_precision", "IP"), ("inlier_recall", "IR"), ("outlier_precision", "OP"), ("outlier_recall", "OR"), ("median_point_distance_m", "median dist m")]
+    for kind in ("uniform", "structured"):
+        mine = [r for r in ok if r["kind"] == kind]
+        if not mine:
+            continue
+        ratios = sorted({r["ratio"] for r in mine}, reverse=True)
+        lines += [f"### {kind} outliers: IP / IR per inlier ratio", ""]
+        table = []
+        for method in methods:
+            cells: list[Any] = [method]
+            for ratio in ratios:
+                cell = [r for r in mine if r["method"] == method and r["ratio"] == ratio]
+                ip, ir = _mean(r["inlier_precision"] or 0.0 for r in cell), _mean(r["inlier_recall"] for r in cell)
+                cells.append(f"{_fmt(ip, 2)} / {_fmt(ir, 2)}" if cell else "-")
+            cells.append(_mean(r["seconds"] for r in mine if r["method"] == method))
+            table.append(cells)
+        lines += _table(["method"] + [f"1/{round(1 / r)}" for r in ratios] + ["mean s"], table)
+        plt = _plt()
+        fig, axes = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.3))
+        for ax, (key, label) in zip(axes, metrics):
+            for method in methods:
+                xs, ys = [], []
+                for ratio in ratios:
+                    value = _mean((r[key] or 0.0) if key == "inlier_precision" else r[key] for r in mine if r["method"] == method and r["ratio"] == ratio)
+                    if value is not None:
+                        xs.append(ratio)
+                        ys.append(value)
+                if xs:
+                    ax.plot(xs, ys, marker="o", label=method)
+            ax.set_xscale("log", base=2)
+            ax.set_xlabel("inlier ratio")
+            ax.set_title(label)
+            if key == "median_point_distance_m":
+                ax.set_yscale("log")
+        axes[0].legend(fontsize=7)
+        lines += [f"![{kind} outliers]({_save(fig, out_dir, f'outliers_{kind}.png')})", ""]
+    return lines
+
+
+def _speed(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Speed (each stage against its reference, same task, same process)",
+        "",
+        "Speed cases run one at a time in the main process after every other case, with the machine's default thread "
+        "counts. Ratio = ours / reference (below 1: ours is faster).",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    table = [
+        [r["method"], r["num_input"], r["seconds"] * 1e3, r.get("reference", "-"), r["reference_seconds"] * 1e3, r["ratio_to_reference"], r["seconds_per_match"] * 1e6]
+        for r in ok
+    ]
+    lines += _table(["stage", "N", "ours ms", "reference", "reference ms", "ratio", "us / item"], table)
+    if ok:
+        plt = _plt()
+        fig, ax = plt.subplots(figsize=(6, 3.4))
+        for stage, group in _by(ok, "method").items():
+            group = sorted(group, key=lambda r: r["num_input"])
+            ax.plot([r["num_input"] for r in group], [r["ratio_to_reference"] for r in group], marker="o", label=stage[0])
+        ax.axhline(1.0, color="grey", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("N")
+        ax.set_ylabel("ours / reference time")
+        ax.legend(fontsize=7)
+        lines += [f"![speed ratios]({_save(fig, out_dir, 'speed.png')})", ""]
+    return lines
+
+
+def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Descriptors",
+        "",
+        "Same keypoints for every descriptor (the pipeline's default: every voxel-downsampled point, at most 5,000). "
+        "Putative (mutual) precision and recall at 0.1 m (recall: of the source keypoints with a target keypoint within "
+        "0.1 m under the truth); feature-match recall: pairs whose precision exceeds 5%; time per 1,000 descriptors "
+        "including downsampling and normals. MVDesc, its ablations and TFeat join this table with issue 11.",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    table = []
+    for (method, split), mine in sorted(_by(ok, "method", "split").items()):
+        table.append(
+            [
+                method,
+                split,
+                len(mine),
+                _mean(r["putative_precision"] for r in mine),
+                _mean(r["putative_recall"] for r in mine),
+                sum(r["feature_match"] for r in mine) / len(mine),
+                _mean(r["seconds_per_1000"] for r in mine),
+            ]
+        )
+    lines += _table(["descriptor", "split", "pairs", "mean precision", "mean recall", "feature-match recall", "s / 1000"], table)
+    return lines
+
+
+# Which data each default was chosen on, so that a reader can tell a tuned-on figure from a
+# held-out one (keep in step with config.py / pipeline.py when a default changes).
+PROVENANCE = """## What the defaults were tuned on
+
+- `RMBPConfig` (cascade, k, caps, threshold 0.52, refine rounds): the stress protocol on the 3DMatch demo pair
+  (`3dmatch-demo-pair`, not in this harness's default data); `rigid_tolerance = 0.2` also looked at the stress
+  protocol on the `3dmatch-redkitchen` 4->0 pair, so that pair's correspondence and outlier rows are not held out.
+- `SolveConfig` (consensus `nearest`, `unkept_weight = 0.02`, `verify = "fitness"`, 32 hypotheses): chosen while
+  looking at the 17 pairs above 30% overlap of `7scenes-redkitchen` frames 600-999 (issue 3), which are this
+  harness's 3DMatch-split pairs of that sequence. Those rows measure the pipeline on data it was tuned on.
+- Held out from every choice: the 9 pairs of 10-30% overlap of `7scenes-redkitchen` 600-999 (the 3DLoMatch split)
+  and the structured-outlier sets.
+- `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
+"""
+
+_SECTIONS: dict[str, Callable[[list[dict[str, Any]], Path], list[str]]] = {
+    "registration": _registration,
+    "correspondences": _correspondences,
+    "outliers": _outliers,
+    "speed": _speed,
+    "descriptors": _descriptors,
+}
+
+
+def build_report(out_dir: str | Path) -> Path:
+    """Writes `OUT/report.md` (and its plots) from the rows in `OUT/results.jsonl`."""
+    from rmbp_rs._core import InvalidInputError
+
+    out = Path(out_dir)
+    rows = read_rows(out / "results.jsonl")
+    if not rows:
+        raise InvalidInputError(f"DIR: {str(out)!r} holds no results.jsonl rows to report")
+    runs = read_rows(out / "runs.jsonl")
+    lines = ["# rmbp_rs benchmark report", ""]
+    if runs:
+        last = runs[-1]["machine"]
+        lines += [
+            f"Machine: {last['cpu']}, {last['cores']} cores, {last['memory_gib']} GiB, {last['system']}, Python {last['python']}.",
+            "",
+            "Versions: " + "; ".join(f"{k} {v}" for k, v in last["versions"].items()),
+            "",
+            "Commands (every run that wrote rows here):",
+            "",
+        ]
+        lines += [f"- `{run['command']}` ({run['started']}, {run['workers']} worker(s), backend {run['backend']})" for run in runs]
+        lines.append("")
+    lines += PROVENANCE.splitlines() + [""]
+    for suite, section in _SECTIONS.items():
+        mine = [r for r in rows if r["suite"] == suite]
+        if not mine:
+            continue
+        lines += section(mine, out)
+        errors = _errors(mine)
+        if errors:
+            lines += ["Cases that did not run or failed (listed, never dropped):", ""] + errors + [""]
+    path = out / "report.md"
+    temporary = path.with_name(".report.md.tmp")
+    temporary.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    temporary.replace(path)
+    return path

@@ -1,0 +1,201 @@
+"""The evaluation harness (`rmbp bench`): every suite's --quick on a tiny real subset (the rows,
+the report, the plots), resuming, Ray against the pool, correspondence files, bad input, and the
+SC2-PCR peer against the ground truth."""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import require_data
+from rmbp_rs import InvalidInputError
+from rmbp_rs.bench.runner import read_rows
+from rmbp_rs.bench.sc2pcr import sc2pcr
+from rmbp_rs.bench.suites import ROW_FIELDS, SUITES, read_correspondence_file
+from rmbp_rs.cli import main
+from rmbp_rs.demo import rotation_about
+from rmbp_rs.stress import pose_errors, transform_points
+
+# Fields that measure time (they differ between two runs of the same case).
+TIMING_FIELDS = {"seconds", "filter_seconds", "solve_seconds", "feature_seconds", "seconds_per_1000", "traceback"}
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", f"{path} is not a PNG"
+    return struct.unpack(">II", data[16:24])
+
+
+def _synthetic_correspondences(rng: np.random.Generator, count: int, inlier_ratio: float, noise: float = 0.005):
+    T = np.eye(4)
+    T[:3, :3] = rotation_about(np.array([0.3, 1.0, -0.2]), 40.0)
+    T[:3, 3] = [0.5, -0.2, 0.3]
+    p = rng.uniform(-1.0, 1.0, size=(count, 3))
+    q = transform_points(T, p) + rng.normal(0.0, noise, size=(count, 3))
+    outliers = rng.random(count) >= inlier_ratio
+    q[outliers] = rng.uniform(-1.5, 1.5, size=(int(outliers.sum()), 3))
+    return p, q, ~outliers, T
+
+
+def test_sc2pcr_recovers_pose_and_inliers(rng):
+    p, q, is_true, T = _synthetic_correspondences(rng, 1500, 0.1)
+    found = sc2pcr(p, q, inlier_distance=0.05)
+    re, te = pose_errors(found.T_target_source, T)
+    assert re < 1.0 and te < 0.02, (re, te)
+    kept_true = np.count_nonzero(found.inliers & is_true)
+    assert kept_true / np.count_nonzero(found.inliers) >= 0.95
+    assert kept_true / np.count_nonzero(is_true) >= 0.95
+
+
+def test_sc2pcr_refuses_what_it_cannot_hold(rng):
+    p, q, _, _ = _synthetic_correspondences(rng, 50, 0.5)
+    with pytest.raises(InvalidInputError, match="max_matches"):
+        sc2pcr(p, q, inlier_distance=0.05, max_matches=40)
+    with pytest.raises(InvalidInputError, match="at least 3"):
+        sc2pcr(p[:2], q[:2], inlier_distance=0.05)
+
+
+def _write_corr(folder: Path, p: np.ndarray, q: np.ndarray, T: np.ndarray, *, header: bool = False) -> tuple[Path, Path]:
+    corr, gt = folder / "corr.txt", folder / "gt.txt"
+    lines = [str(len(p))] if header else []
+    lines += [" ".join(repr(v) for v in np.concatenate([a, b]).tolist()) for a, b in zip(p, q)]
+    corr.write_text("\n".join(lines) + "\n")
+    gt.write_text("\n".join(" ".join(repr(v) for v in row) for row in T.tolist()) + "\n")
+    return corr, gt
+
+
+def test_correspondence_file_reader(tmp_path, rng):
+    p, q, _, T = _synthetic_correspondences(rng, 20, 0.5)
+    corr, gt = _write_corr(tmp_path, p, q, T, header=True)
+    p2, q2, T2 = read_correspondence_file(corr, gt)
+    np.testing.assert_array_equal(p2, p)
+    np.testing.assert_array_equal(q2, q)
+    np.testing.assert_array_equal(T2, T)
+    with pytest.raises(InvalidInputError, match="--corr: no such file"):
+        read_correspondence_file(tmp_path / "missing.txt", gt)
+    (tmp_path / "short.txt").write_text("1 2 3 4 5\n1 2 3 4 5 6\n1 2 3 4 5 6\n")
+    with pytest.raises(InvalidInputError, match="row 1 .* 5 values"):
+        read_correspondence_file(tmp_path / "short.txt", gt)
+    (tmp_path / "nan.txt").write_text("1 2 3 4 5 nan\n" * 3)
+    with pytest.raises(InvalidInputError, match="non-finite"):
+        read_correspondence_file(tmp_path / "nan.txt", gt)
+    (tmp_path / "bad_gt.txt").write_text("1 0 0\n0 1 0\n")
+    with pytest.raises(InvalidInputError, match="--gt: .* 6 numbers"):
+        read_correspondence_file(corr, tmp_path / "bad_gt.txt")
+    (tmp_path / "scaled_gt.txt").write_text("2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n")
+    with pytest.raises(InvalidInputError, match="not a rigid"):
+        read_correspondence_file(corr, tmp_path / "scaled_gt.txt")
+
+
+def test_bench_correspondence_file_runs_ours_and_every_peer(tmp_path, rng, capsys):
+    p, q, _, T = _synthetic_correspondences(rng, 600, 0.2)
+    corr, gt = _write_corr(tmp_path, p, q, T)
+    out = tmp_path / "out"
+    status = main(["bench", "correspondences", "--corr", str(corr), "--gt", str(gt), "--out", str(out), "--workers", "1", "--quiet"])
+    assert status == 0
+    rows = read_rows(out / "results.jsonl")
+    from rmbp_rs.bench.peers import CORRESPONDENCE_METHODS
+
+    assert {r["method"] for r in rows} == set(CORRESPONDENCE_METHODS)
+    by_method = {r["method"]: r for r in rows}
+    # The file has no descriptors, so the ratio test cannot run; TEASER++ does not install here.
+    assert "without descriptors" in by_method["ratio"]["error"]
+    assert by_method["teaser"]["error"].startswith("cannot run: TEASER++")
+    for method in ("rmbp", "rmbp-paper", "engine-ransac", "sc2pcr", "open3d-ransac-1m", "kiss-matcher"):
+        row = by_method[method]
+        assert row["error"] is None, row
+        assert row["num_input"] == 600 and 0.1 < row["input_inlier_ratio"] < 0.3
+        assert row["success"] is True, row
+    assert by_method["sc2pcr"]["inlier_precision"] > 0.9 and by_method["sc2pcr"]["inlier_recall"] > 0.9
+    report = (out / "report.md").read_text()
+    assert f"file:{corr}" in report and "cannot run: TEASER++" in report
+
+
+def test_bench_bad_input_is_a_clear_error(tmp_path, capsys):
+    assert main(["bench", "correspondences", "--corr", str(tmp_path / "none.txt"), "--gt", "x", "--out", str(tmp_path)]) == 2
+    assert "--corr: no such file" in capsys.readouterr().err
+    (tmp_path / "c.txt").write_text("0 0 0 0 0 0\n")
+    assert main(["bench", "correspondences", "--corr", str(tmp_path / "c.txt"), "--out", str(tmp_path)]) == 2
+    assert "one --gt per --corr" in capsys.readouterr().err
+    assert main(["bench", "registration", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path)]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert main(["bench", "report", str(tmp_path / "empty")]) == 2
+    assert "no results.jsonl rows" in capsys.readouterr().err
+
+
+def test_bench_refuses_training_frames(tmp_path, capsys):
+    require_data("7scenes-redkitchen")
+    assert main(["bench", "registration", "--data", "7scenes-redkitchen:0:100", "--out", str(tmp_path)]) == 2
+    assert "reserved as MVDesc training data" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    """`rmbp bench all --quick` on the 3DMatch redkitchen pair (one real pair)."""
+    data = require_data("3dmatch-redkitchen")
+    out = tmp_path_factory.mktemp("bench")
+    status = main(["bench", "all", "--data", str(data), "--quick", "--out", str(out), "--workers", "2", "--quiet"])
+    assert status == 0
+    return out
+
+
+def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
+    rows = read_rows(quick_run / "results.jsonl")
+    assert {r["suite"] for r in rows} == set(SUITES)
+    for row in rows:
+        assert set(ROW_FIELDS) <= set(row), row
+    registration = {r["method"]: r for r in rows if r["suite"] == "registration"}
+    assert registration["ours"]["error"] is None and registration["ours"]["success"] is True
+    assert registration["ours"]["split"] == "3DMatch" and 0.3 < registration["ours"]["overlap"] < 1
+    assert registration["open3d-ransac-100k"]["error"] is None
+    assert registration["kiss-matcher"]["error"] is None
+    assert registration["teaser"]["error"].startswith("cannot run:")
+    outliers = [r for r in rows if r["suite"] == "outliers" and r["error"] is None]
+    assert {r["kind"] for r in outliers} == {"uniform", "structured"}
+    # 150 true matches (or all the pair has) at each ratio: the input ratio is the one asked for.
+    for r in outliers:
+        assert abs(r["input_inlier_ratio"] - r["ratio"]) < 0.01, r
+    speed = [r for r in rows if r["suite"] == "speed"]
+    assert all(r["error"] is None and r["reference_seconds"] > 0 for r in speed), speed
+    report = (quick_run / "report.md").read_text()
+    for heading in ("## Registration", "## Correspondences", "## Outliers", "## Speed", "## Descriptors", "Machine:", "Versions:", "rmbp bench all"):
+        assert heading in report
+    for plot in ("registration_recall", "correspondences", "outliers_uniform", "outliers_structured", "speed"):
+        width, height = _png_size(quick_run / "plots" / f"{plot}.png")
+        assert width > 200 and height > 100
+        assert f"plots/{plot}.png" in report
+
+
+def test_rerun_resumes_and_report_rebuilds_from_results(quick_run, capsys):
+    results = quick_run / "results.jsonl"
+    rows = read_rows(results)
+    # Drop two finished rows and tear the last line, as an interrupted run would leave it.
+    kept = [json.dumps(r) for r in rows if r["suite"] != "descriptors"]
+    results.write_text("\n".join(kept) + "\n" + '{"suite": "regis')
+    (quick_run / "report.md").unlink()
+    status = main(["bench", "descriptors", "--data", str(require_data("3dmatch-redkitchen")), "--quick", "--out", str(quick_run), "--workers", "1", "--quiet"])
+    assert status == 0
+    assert "1 new rows" in capsys.readouterr().out
+    again = read_rows(results)
+    assert len(again) == len(kept) + 1
+    (quick_run / "report.md").unlink()
+    assert main(["bench", "report", str(quick_run)]) == 0
+    assert "## Descriptors" in (quick_run / "report.md").read_text()
+
+
+def test_ray_backend_equals_the_pool(tmp_path):
+    data = require_data("3dmatch-redkitchen")
+    common = ["--data", str(data), "--quick", "--methods", "rmbp,rmbp-paper,mutual,engine-ransac", "--workers", "2", "--quiet"]
+    assert main(["bench", "correspondences", "--out", str(tmp_path / "pool"), *common]) == 0
+    assert main(["bench", "correspondences", "--out", str(tmp_path / "ray"), "--backend", "ray", *common]) == 0
+
+    def comparable(folder: Path) -> list[dict]:
+        rows = read_rows(folder / "results.jsonl")
+        return sorted(({k: v for k, v in r.items() if k not in TIMING_FIELDS} for r in rows), key=lambda r: (r["case"], r["method"]))
+
+    pool, ray = comparable(tmp_path / "pool"), comparable(tmp_path / "ray")
+    assert len(pool) == 4 and pool == ray
