@@ -40,8 +40,22 @@ def rmbp(
     cascade_max_incompatible: int | None,
     refine_rounds: int,
     rigid_tolerance: float | None,
+    rigid_distance: float | None,
+    consensus_distance: float | None,
     far_sample_rank: int,
     far_exact_below: int,
+) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
+def rmbp_authors(
+    points_source: NDArray[np.float64],
+    points_target: NDArray[np.float64],
+    prior: NDArray[np.float64] | None,
+    *,
+    k: int | None,
+    l: int | None,
+    max_compatible: int,
+    max_incompatible: int,
+    max_iterations: int,
+    belief_threshold: float,
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
 def ransac(
     points_source: NDArray[np.float64],

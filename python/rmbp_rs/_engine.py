@@ -180,6 +180,19 @@ def rmbp(
     if config.l is not None and config.l >= count:
         raise InvalidInputError(f"RMBPConfig.l: expected l < number of matches {count}, got {config.l}")
     prior_array = None if prior is None else as_float_vector("prior", prior, length=count, low=0.0, high=1.0)
+    if config.algorithm == "authors":
+        outcome = _core.rmbp_authors(
+            source,
+            target,
+            prior_array,
+            k=config.k,
+            l=config.l,
+            max_compatible=config.max_compatible,
+            max_incompatible=config.max_incompatible,
+            max_iterations=config.max_iterations,
+            belief_threshold=config.belief_threshold,
+        )
+        return RMBPResult(*outcome)
     belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda_ = _core.rmbp(
         source,
         target,
@@ -199,6 +212,8 @@ def rmbp(
         cascade_max_incompatible=config.cascade_max_incompatible,
         refine_rounds=config.refine_rounds,
         rigid_tolerance=config.rigid_tolerance,
+        rigid_distance=config.rigid_distance,
+        consensus_distance=config.consensus_distance,
         far_sample_rank=config.far_sample_rank,
         far_exact_below=config.far_exact_below,
     )

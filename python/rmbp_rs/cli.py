@@ -61,6 +61,28 @@ def _parser() -> argparse.ArgumentParser:
     filt.add_argument("match_file", type=Path, help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
     filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
     filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
+    filt.add_argument(
+        "--rigid-tolerance",
+        type=float,
+        default=None,
+        metavar="DIST",
+        help="two matches are compatible only when their point distances in the two clouds differ by at most DIST "
+        "(the file's unit; RMBPConfig.rigid_distance). Default: the engine's relative test (20%%)",
+    )
+    filt.add_argument(
+        "--consensus",
+        type=float,
+        default=None,
+        metavar="DIST",
+        help="keep the matches within DIST of the rigid pose RANSAC finds from RMBP's kept matches (RMBPConfig.consensus_distance)",
+    )
+    filt.add_argument("--scale-free", action="store_true", help="no rigidity test at all: ranks only, as the paper (any scale)")
+    filt.add_argument(
+        "--preset",
+        choices=("rmbp_rs", "authors"),
+        default="rmbp_rs",
+        help="'authors': the authors' published algorithm (RMBPConfig.authors(): one round, threshold 0.45, 20 sweeps)",
+    )
     filt.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
 
     from rmbp_rs.pipeline import add_register_command
@@ -139,7 +161,11 @@ def _registration_demo(args: argparse.Namespace) -> int:
     print("rmbp demo: a generated textured room, rendered to RGB-D (100 frames), fused into two fragments")
     print(f"  fragments overlap {report.overlap:.0%}; registering the {'first into the second' if args.inverse else 'second into the first'}")
     status = "registered" if report.converged else f"FAILED: {report.reason}"
-    print(f"  {status}: {report.num_putative} putative matches, {report.num_kept} kept by RMBP, {report.num_inliers} RANSAC inliers")
+    print(
+        f"  {status}: {report.num_putative} putative matches, {report.num_kept} kept by RMBP, "
+        f"{report.num_kept_agreeing} kept and agreeing with the pose (green in the picture), "
+        f"{report.num_inliers} in the consensus (nearest-descriptor matches within the inlier distance)"
+    )
     print(f"  error against the truth: rotation {report.rotation_error_deg:.3f} deg, translation {report.translation_error * 100:.2f} cm")
     print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in report.seconds.items()) + f"; all {total:.1f}")
     if report.png:
@@ -148,9 +174,21 @@ def _registration_demo(args: argparse.Namespace) -> int:
 
 
 def _filter(args: argparse.Namespace) -> int:
-    config = RMBPConfig()
+    config = RMBPConfig.authors() if args.preset == "authors" else RMBPConfig()
+    if args.preset == "authors" and (args.rigid_tolerance is not None or args.scale_free):
+        raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free")
     if args.belief_threshold is not None:
         config = replace(config, belief_threshold=args.belief_threshold)
+    if args.scale_free and args.rigid_tolerance is not None:
+        raise InvalidInputError("--scale-free: contradicts --rigid-tolerance (scale-free means no rigidity test)")
+    if args.rigid_tolerance is not None:
+        config = replace(config, rigid_distance=args.rigid_tolerance)
+    if args.scale_free:
+        config = replace(config, rigid_tolerance=None, rigid_distance=None)
+    if args.consensus is not None:
+        if args.preset == "authors":
+            raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
+        config = replace(config, consensus_distance=args.consensus)
     matches = read_match_file(args.match_file)
     start = time.perf_counter()
     result = rmbp(matches.points_source, matches.points_target, matches.values, config=config)
@@ -179,6 +217,9 @@ def _filter(args: argparse.Namespace) -> int:
         "converged": result.converged,
         "lambda": result.lambda_,
         "belief_threshold": config.belief_threshold,
+        "rigid_tolerance": config.rigid_tolerance,
+        "rigid_distance": config.rigid_distance,
+        "consensus_distance": config.consensus_distance,
         "seconds": seconds,
     }
     if args.json:

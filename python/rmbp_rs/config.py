@@ -91,10 +91,24 @@ class RMBPConfig:
         rigid_tolerance: beyond the paper, two matches are compatible only when their point
             distances in the two clouds agree within this fraction (rigid, same-scale
             registration, the paper's setting). `None` turns it off.
+        rigid_distance: the same test with an absolute tolerance in the clouds' unit: two matches
+            are compatible only when their point distances in the two clouds differ by at most
+            this; when set, `rigid_tolerance` is not used. Real localisation noise is a few
+            millimetres whatever the distance, so a relative bound drops close true pairs (whose
+            residual is a large fraction of their distance). `None` (default: the engine knows
+            no unit); the pipeline sets it to `FilterConfig.rigid_distance_factor` x voxel size.
+            With both `None` the filter is scale-free (ranks only, the paper).
+        consensus_distance: beyond the paper, a consensus step: the kept matches become those
+            within this distance (clouds' unit) of the rigid pose RANSAC finds when it samples
+            mostly from RMBP's kept matches (the others weigh 0.02) and counts support over all.
+            RMBP ranks; rigid geometry with a metric tolerance decides. `inliers` is then that
+            consensus set (beliefs unchanged). `None` (default): RMBP's threshold decides.
         far_sample_rank: the far test's r_l (distance to the l-th nearest point) is estimated
             from a seeded subsample of fraction far_sample_rank / (l + 1), as the distance to the
             far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it).
         far_exact_below: clouds with at most this many distinct points get the exact r_l.
+        algorithm: `"rmbp_rs"` (this library's filter, the fields above) or `"authors"` (the
+            authors' program, see `RMBPConfig.authors()`).
     """
 
     k: int | None = None
@@ -112,11 +126,26 @@ class RMBPConfig:
     cascade_max_incompatible: int | None = 2
     refine_rounds: int = 5
     rigid_tolerance: float | None = 0.2
+    rigid_distance: float | None = None
+    consensus_distance: float | None = None
     far_sample_rank: int = 16
     far_exact_below: int = 0
+    algorithm: str = "rmbp_rs"
+
+    @classmethod
+    def authors(cls) -> "RMBPConfig":
+        """The authors' published RMBP (zlthinker/RMBP's command line; the graph and BP steps of
+        `rust/src/authors.rs`): one round, one-directional k-NN lists, k = min(5, 1% of N),
+        l = clamp(2% of N, 100, 500), caps 10 / 50, lambda from Simon's condition, 20 sweeps,
+        belief >= 0.45. It refuses 100 matches or fewer and drops matches that repeat a point.
+        Only `k`, `l`, the caps, `max_iterations` and `belief_threshold` apply to it."""
+        return cls(k=None, l=None, max_compatible=10, max_incompatible=50, max_iterations=20, belief_threshold=0.45,
+                   cascade=False, refine_rounds=0, rigid_tolerance=None, algorithm="authors")
 
     def __post_init__(self) -> None:
         owner = "RMBPConfig"
+        if self.algorithm not in ("rmbp_rs", "authors"):
+            raise InvalidInputError(f"{owner}.algorithm: expected 'rmbp_rs' or 'authors', got {self.algorithm!r}")
         _check_int(owner, "k", self.k, 1, optional=True)
         _check_int(owner, "l", self.l, 1, optional=True)
         _check_int(owner, "max_compatible", self.max_compatible, 0)
@@ -132,6 +161,8 @@ class RMBPConfig:
         _check_int(owner, "cascade_max_incompatible", self.cascade_max_incompatible, 0, optional=True)
         _check_int(owner, "refine_rounds", self.refine_rounds, 0)
         _check_float(owner, "rigid_tolerance", self.rigid_tolerance, low=0.0, low_open=True, optional=True)
+        _check_float(owner, "rigid_distance", self.rigid_distance, low=0.0, low_open=True, optional=True)
+        _check_float(owner, "consensus_distance", self.consensus_distance, low=0.0, low_open=True, optional=True)
         _check_int(owner, "far_sample_rank", self.far_sample_rank, 1)
         _check_int(owner, "far_exact_below", self.far_exact_below, 0)
         if self.k is not None and self.l is not None and self.l < self.k:

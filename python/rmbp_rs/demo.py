@@ -145,6 +145,7 @@ class RegistrationDemoReport:
     translation_error: float
     num_putative: int
     num_kept: int
+    num_kept_agreeing: int
     num_inliers: int
     fitness: float
     inlier_rmse: float
@@ -189,10 +190,10 @@ def run_registration_demo(
         result = register(source, target)
         seconds.update({f"register.{k}": v for k, v in result.timings.items()})
         rotation_error, translation_error = pose_errors(result.T_target_source, T_target_source_truth)
+        mask = inlier_mask(result)
         if png is not None:
             from rmbp_rs.render import render_registration_png
 
-            mask = inlier_mask(result)
             render_registration_png(
                 png,
                 np.asarray(source.points),
@@ -204,7 +205,8 @@ def run_registration_demo(
                 correspondence_set_rejected=result.putative_matches[~mask],
                 title=(
                     f"rmbp demo: rotation error {rotation_error:.2f} deg, translation error "
-                    f"{translation_error * 100:.1f} cm, {result.num_inliers} inliers"
+                    f"{translation_error * 100:.1f} cm; {result.num_putative} putative, {result.num_kept} kept by RMBP, "
+                    f"{int(mask.sum())} kept and agreeing, {result.num_inliers} in the consensus"
                 ),
             )
     return RegistrationDemoReport(
@@ -214,6 +216,7 @@ def run_registration_demo(
         translation_error=translation_error,
         num_putative=result.num_putative,
         num_kept=result.num_kept,
+        num_kept_agreeing=int(mask.sum()),
         num_inliers=result.num_inliers,
         fitness=result.fitness,
         inlier_rmse=result.inlier_rmse,

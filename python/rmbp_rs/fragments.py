@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rmbp_rs._core import InvalidInputError
+from rmbp_rs.io import publish_mode
 from rmbp_rs.sequence import _FRAME_FILE, _INTRINSICS_FILE, FrameRange, RGBDSequence, check_rigid, _open3d
 
 __all__ = [
@@ -245,8 +246,7 @@ def _is_sequence_input(path: Path, sequence_dir: Path) -> bool:
 
 def _replace_atomically(temporary: Path, target: Path) -> None:
     try:
-        # mkstemp creates files 0600; outputs should be as readable as any other written file.
-        os.chmod(temporary, 0o644)
+        publish_mode(temporary)
         os.replace(temporary, target)
     except BaseException:
         temporary.unlink(missing_ok=True)

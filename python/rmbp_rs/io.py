@@ -17,7 +17,15 @@ from numpy.typing import NDArray
 
 from rmbp_rs._core import InvalidInputError
 
-__all__ = ["MatchFile", "read_match_file", "write_match_file", "write_atomically"]
+__all__ = ["MatchFile", "publish_mode", "read_match_file", "write_match_file", "write_atomically"]
+
+
+def publish_mode(path: str | os.PathLike[str]) -> None:
+    """Gives a file made by `tempfile.mkstemp` (always 0600) the permissions any newly created
+    file gets, 0666 less the process umask, before it is renamed into place."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
 
 
 @dataclass(frozen=True)
@@ -84,6 +92,7 @@ def write_atomically(path: str | os.PathLike[str], text: str, *, protect: tuple[
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as stream:
             stream.write(text)
+        publish_mode(temporary)
         os.replace(temporary, target)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)

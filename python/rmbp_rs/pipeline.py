@@ -19,7 +19,7 @@ import os
 import sys
 import time
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Iterator, Literal, Protocol, Union, runtime_checkable
 
@@ -48,6 +48,7 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationResult",
     "SolveConfig",
+    "STRICT_MIN_MARGIN",
     "SolveResult",
     "add_register_command",
     "compute_descriptors",
@@ -237,18 +238,42 @@ class FilterConfig:
             experiments, so the graph alone decides); `"descriptor"`: from the rank of the
             match's descriptor distance, see `descriptor_prior`.
         sampling_weights: give RANSAC the RMBP beliefs of the kept matches as sampling weights.
+        rigid_distance_factor: RMBP's rigidity test with an absolute tolerance of this many voxel
+            sizes (`RMBPConfig.rigid_distance`, in the clouds' unit), unless `rmbp` sets one
+            itself. `None`: `rmbp`'s own test (relative `rigid_tolerance` by default). 1.5 (the
+            solver's inlier distance): on the stress generator (3DMatch demo pair, 150 true
+            matches with 2 cm of noise per axis, ratios 1/4-1/256, 3 seeds) inlier recall rose from
+            0.81/0.87/0.82/0.74/0.58 (relative 0.2) to 0.96/0.99/0.95/0.92/0.85 at IP >= 0.95;
+            1 and 2 voxels gave 0.92-0.83 and 0.97-0.82 (benches/RESULTS.md).
+        consensus_factor: RMBP's consensus step (`RMBPConfig.consensus_distance`) at this many
+            voxel sizes, unless `rmbp` sets one itself: the kept set becomes the matches within it
+            of the rigid pose best supported by samples drawn from RMBP's kept matches. `None`:
+            RMBP's threshold decides (default). At 1.5 voxels the filter's inlier recall on the
+            same stress generator rose to 1.00 at every ratio 1/4-1/512 (IP >= 0.95 down to
+            1/256, 0.89 at 1/512), but the pipeline does not need it: on the 90 generated-room
+            pairs the verdict was tuned on, recall went from 78 to 79 of 90 and verdict precision
+            fell from 77/81 to 77/84, since a consensus-only kept set leaves RANSAC one basin to
+            propose and the margin test nothing to compare.
     """
 
     method: Literal["rmbp", "mutual", "none"] = "rmbp"
     rmbp: RMBPConfig = RMBPConfig()
     prior: Literal["uniform", "descriptor"] = "uniform"
     sampling_weights: bool = False
+    rigid_distance_factor: float | None = 1.5
+    consensus_factor: float | None = None
 
     def __post_init__(self) -> None:
         _choice("FilterConfig", "method", self.method, ("rmbp", "mutual", "none"))
         _instance("FilterConfig", "rmbp", self.rmbp, RMBPConfig)
         _choice("FilterConfig", "prior", self.prior, ("uniform", "descriptor"))
         _boolean("FilterConfig", "sampling_weights", self.sampling_weights)
+        _positive("FilterConfig", "rigid_distance_factor", self.rigid_distance_factor, optional=True)
+        _positive("FilterConfig", "consensus_factor", self.consensus_factor, optional=True)
+
+
+# The margin test's threshold when it is turned on (`SolveConfig.min_margin`, see there).
+STRICT_MIN_MARGIN = 0.3
 
 
 @dataclass(frozen=True)
@@ -286,6 +311,28 @@ class SolveConfig:
             Open3D's feature RANSAC scores every hypothesis; it measures overlap, which wrong
             poses rarely fake, where support among 2-6% true matches often favours a wrong pose.
             `"support"`: the hypothesis with most support (plain RANSAC).
+        basin_factor: with `verify="fitness"`, two hypotheses lie in different basins when they
+            move the source keypoints apart by more than this many voxel sizes (RMS; 6 x 5 cm =
+            0.3 m, the translation bound of the field's RE/TE success test). The best hypothesis of
+            another basin is the runner-up (`RegistrationResult.T_runner_up`).
+        min_margin: the verdict's margin test: the result is `converged` only when the chosen
+            pose's keypoint fitness exceeds the runner-up's by at least this fraction of it,
+            `(f_best - f_runner_up) / f_best >= min_margin`; otherwise `converged=False` with the
+            margin and the runner-up in the reason. `None` (default): no margin test; the margin
+            is still reported. `STRICT_MIN_MARGIN` (0.3), with `rival_support_ratio`, was chosen on
+            90 pairs of six generated rooms
+            (`rmbp_rs.synthetic`, 300 frames each, none of the harness's data): 8 of the 12 wrong
+            poses there had a rival of margin 0.06-0.29 and at least 0.93 x their support; the
+            right poses had no such rival (one had a rival of margin 0.03 but 0.79 x the support).
+            Verdict precision there 78/90 -> 78/82, no right pose given up (benches/RESULTS.md).
+            It is not the default because on the harness's 7-Scenes pairs it also turned one
+            right pose of 17 above 30% overlap into a failure (a rival with 0.94 x the support and
+            a margin of 0.08): the gain in verdict precision there is in `benches/REPORT.md`
+            (method `ours-strict`).
+        rival_support_ratio: a hypothesis of another basin competes (is a runner-up) only when
+            RANSAC found at least this fraction of the chosen pose's support for it: a rival that
+            fits the keypoints about as well and is about as well supported makes the evidence
+            ambiguous; one with clearly less support does not.
     """
 
     method: Literal["ransac", "fgr"] = "ransac"
@@ -296,6 +343,9 @@ class SolveConfig:
     consensus: Literal["nearest", "putative", "kept"] = "nearest"
     unkept_weight: float = 0.02
     verify: Literal["fitness", "support"] = "fitness"
+    basin_factor: float = 6.0
+    min_margin: float | None = None
+    rival_support_ratio: float = 0.85
 
     def __post_init__(self) -> None:
         _choice("SolveConfig", "method", self.method, ("ransac", "fgr"))
@@ -309,6 +359,12 @@ class SolveConfig:
         ):
             raise _fail("SolveConfig", "unkept_weight", "a number in [0, 1]", self.unkept_weight)
         _choice("SolveConfig", "verify", self.verify, ("fitness", "support"))
+        _positive("SolveConfig", "basin_factor", self.basin_factor)
+        _positive("SolveConfig", "rival_support_ratio", self.rival_support_ratio)
+        if self.min_margin is not None and (
+            isinstance(self.min_margin, bool) or not isinstance(self.min_margin, (int, float)) or not 0.0 <= float(self.min_margin) < 1.0
+        ):
+            raise _fail("SolveConfig", "min_margin", "a number in [0, 1) or None", self.min_margin)
 
 
 @dataclass(frozen=True)
@@ -473,6 +529,11 @@ class RegistrationResult:
         timings: seconds per stage, in pipeline order, plus `"total"`.
         parameters: the derived values the run used (voxel size, distances, radii, counts).
         config: the configuration used.
+        margin: how clearly the evidence singles out the pose: `(f_best - f_runner_up) / f_best`
+            with f the keypoint fitness of the chosen pose and of the best pose of a different
+            basin (`SolveConfig.basin_factor`); 1.0 when no other basin was proposed; `None` when
+            not measured (FGR, `verify="support"`, or no solve).
+        T_runner_up: (4, 4) that runner-up pose, or `None`.
     """
 
     T_target_source: NDArray[np.float64] = field(repr=False)
@@ -494,6 +555,8 @@ class RegistrationResult:
     timings: dict[str, float] = field(repr=False)
     parameters: dict[str, Any] = field(repr=False)
     config: RegistrationConfig = field(repr=False)
+    margin: float | None = None
+    T_runner_up: NDArray[np.float64] | None = field(repr=False, default=None)
 
     @property
     def num_putative(self) -> int:
@@ -518,8 +581,11 @@ class RegistrationResult:
             "num_keypoints_target": int(self.keypoints_target.shape[0]),
             "num_putative": self.num_putative,
             "num_kept": self.num_kept,
+            "num_kept_agreeing": int(np.count_nonzero(self.inliers)),
             "num_inliers": self.num_inliers,
             "iterations": self.iterations,
+            "margin": self.margin,
+            "T_runner_up": None if self.T_runner_up is None else self.T_runner_up.tolist(),
             "timings": dict(self.timings),
             "parameters": dict(self.parameters),
             "config": asdict(self.config),
@@ -760,8 +826,11 @@ def filter_matches(
     keypoints_target: NDArray[np.float64],
     matches: PutativeMatches,
     config: FilterConfig = FilterConfig(),
+    *,
+    voxel_size: float | None = None,
 ) -> FilterResult:
-    """Decides which putative matches go to the solver (see `FilterConfig.method`)."""
+    """Decides which putative matches go to the solver (see `FilterConfig.method`); `voxel_size`
+    scales `FilterConfig.rigid_distance_factor` (no absolute test without it)."""
     count = len(matches)
     if config.prior == "descriptor":
         prior = descriptor_prior(matches.distances)
@@ -771,7 +840,13 @@ def filter_matches(
         return FilterResult(kept=np.ones(count, dtype=bool), prior=prior, belief=None)
     points_source = keypoints_source[matches.pairs[:, 0]]
     points_target = keypoints_target[matches.pairs[:, 1]]
-    outcome = rmbp(points_source, points_target, None if config.prior == "uniform" else prior, config=config.rmbp)
+    rmbp_config = config.rmbp
+    if voxel_size is not None and rmbp_config.algorithm == "rmbp_rs":
+        if config.rigid_distance_factor is not None and rmbp_config.rigid_distance is None:
+            rmbp_config = replace(rmbp_config, rigid_distance=config.rigid_distance_factor * voxel_size)
+        if config.consensus_factor is not None and rmbp_config.consensus_distance is None and count >= 3:
+            rmbp_config = replace(rmbp_config, consensus_distance=config.consensus_factor * voxel_size)
+    outcome = rmbp(points_source, points_target, None if config.prior == "uniform" else prior, config=rmbp_config)
     return FilterResult(kept=outcome.inliers, prior=prior, belief=outcome.belief, iterations=outcome.iterations)
 
 
@@ -863,6 +938,63 @@ def _rows_in(pool: NDArray[np.int64], pairs: NDArray[np.int64], num_source: int)
     found = rows >= 0
     rows[found & (pool[np.maximum(rows, 0), 1] != pairs[:, 1])] = -1
     return rows
+
+
+def _runner_up(
+    T_chosen: NDArray[np.float64],
+    first: SolveResult,
+    keypoints_source: NDArray[np.float64],
+    keypoints_target: NDArray[np.float64],
+    *,
+    distance: float,
+    basin_distance: float,
+    min_support: int,
+    chosen_support: int,
+    rival_support_ratio: float,
+    parameters: dict[str, Any],
+) -> tuple[float, NDArray[np.float64] | None]:
+    """(margin, runner-up pose): the best-fitting of RANSAC's hypotheses that lies in another
+    basin and has at least `min_support` supporting matches and `rival_support_ratio` x the
+    chosen pose's support; margin 1 when there is none.
+
+    Only RANSAC's own hypotheses compete. A second RANSAC on the matches that disagree with the
+    chosen pose was tried: on the generated rooms it was tuned on it found rivals for nearly every
+    pair (floors and repeated boxes), and no threshold then separated right poses from wrong ones
+    (at min_margin 0.3 recall fell from 78 to 58 of 90; benches/RESULTS.md)."""
+    supported = first.hypothesis_support >= max(min_support, rival_support_ratio * chosen_support)
+    rivals_all = first.hypotheses[supported]
+    rival_support = first.hypothesis_support[supported]
+    pool = np.concatenate([np.asarray(T_chosen, dtype=np.float64)[None], rivals_all])
+    rivals = np.flatnonzero(_other_basins(pool, 0, keypoints_source, basin_distance))
+    fitness, _ = keypoint_fitness(keypoints_source, keypoints_target, pool[np.concatenate([[0], rivals])], max_correspondence_distance=distance)
+    best = float(fitness[0])
+    parameters["chosen_keypoint_fitness"] = best
+    parameters["num_runner_up_candidates"] = int(len(rivals))
+    if not len(rivals):
+        parameters["runner_up_keypoint_fitness"] = 0.0
+        return 1.0, None
+    top = int(np.argmax(fitness[1:]))
+    runner_up_fitness = float(fitness[1 + top])
+    parameters["runner_up_keypoint_fitness"] = runner_up_fitness
+    parameters["runner_up_support"] = int(rival_support[rivals[top] - 1])
+    margin = (best - runner_up_fitness) / best if best > 0 else 0.0
+    return margin, pool[rivals[top]].copy()
+
+
+def _other_basins(
+    hypotheses: NDArray[np.float64], chosen: int, keypoints_source: NDArray[np.float64], distance: float
+) -> NDArray[np.bool_]:
+    """(H,) whether each hypothesis moves the source keypoints (RMS) more than `distance` away
+    from where hypothesis `chosen` puts them: a different basin, a different answer."""
+    # RMS displacement of the points under T_a vs T_b equals that of (T_a - T_b) applied to them:
+    # computed from the keypoints' mean and scatter, one 4x4 difference per hypothesis.
+    centred = keypoints_source - keypoints_source.mean(axis=0)
+    scatter = centred.T @ centred / max(1, len(centred))
+    mean = keypoints_source.mean(axis=0)
+    delta = hypotheses - hypotheses[chosen]
+    A, b = delta[:, :3, :3], delta[:, :3, 3] + np.einsum("hij,j->hi", delta[:, :3, :3], mean)
+    squared = np.einsum("hij,jk,hik->h", A, scatter, A) + np.einsum("hi,hi->h", b, b)
+    return np.sqrt(np.maximum(squared, 0.0)) > distance
 
 
 def _normals(cloud: Any, radius: float) -> Any:
@@ -1035,7 +1167,7 @@ def register(
 
     # 5. Filter: RMBP's beliefs (or a baseline's keep-all) decide what the solver sees.
     with _timed(timings, "filter"):
-        filtered = filter_matches(keypoints_source, keypoints_target, matches, config.filter)
+        filtered = filter_matches(keypoints_source, keypoints_target, matches, config.filter, voxel_size=voxel)
     kept_pairs = matches.pairs[filtered.kept]
     # With a wider consensus set a few kept matches (or none, when the others are sampled too)
     # suffice; otherwise the kept ones must reach min_inliers on their own.
@@ -1058,6 +1190,8 @@ def register(
 
     # 6. Solve: a rigid transform from the kept matches.
     distance = config.solve_distance
+    margin: float | None = None
+    T_runner_up: NDArray[np.float64] | None = None
     with _timed(timings, "solve"):
         weights = None
         if config.filter.sampling_weights and filtered.belief is not None:
@@ -1088,6 +1222,19 @@ def register(
                 parameters["chosen_hypothesis"] = int(order[0])
                 parameters["chosen_keypoint_fitness"] = float(hypothesis_fitness[order[0]])
             residual_pool = np.linalg.norm(pool_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - pool_target, axis=1)
+            if solve_config.verify == "fitness" and len(every.hypotheses):
+                margin, T_runner_up = _runner_up(
+                    T_chosen,
+                    every,
+                    keypoints_source,
+                    keypoints_target,
+                    distance=distance,
+                    basin_distance=solve_config.basin_factor * voxel,
+                    min_support=min_inliers,
+                    chosen_support=int(np.count_nonzero(residual_pool < distance)),
+                    rival_support_ratio=solve_config.rival_support_ratio,
+                    parameters=parameters,
+                )
             kept_source = keypoints_source[kept_pairs[:, 0]]
             kept_target = keypoints_target[kept_pairs[:, 1]]
             residual_kept = np.linalg.norm(kept_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - kept_target, axis=1)
@@ -1115,7 +1262,15 @@ def register(
         fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, distance)
     converged = solved.num_inliers >= min_inliers
     reason = None
-    if not converged:
+    if converged and margin is not None and solve_config.min_margin is not None and margin < solve_config.min_margin:
+        converged = False
+        reason = (
+            f"the evidence does not single out one pose: the best pose's keypoint fitness "
+            f"{parameters['chosen_keypoint_fitness']:.3f} beats the best pose of another basin "
+            f"({parameters['runner_up_keypoint_fitness']:.3f}, see T_runner_up) by a margin of {margin:.3f}, "
+            f"below min_margin = {solve_config.min_margin:g}"
+        )
+    elif not converged:
         pool_size, pool_name = (
             (len(nearest), "nearest-descriptor")
             if on_nearest
@@ -1155,6 +1310,8 @@ def register(
         inliers=solved.inliers,
         iterations=solved.iterations,
         timings=timings,
+        margin=margin,
+        T_runner_up=T_runner_up,
         **evidence,  # type: ignore[arg-type]
     )
 
@@ -1330,7 +1487,7 @@ def run_register(args: argparse.Namespace) -> int:
         points_target = np.asarray(load_cloud(target, name="target").points)
         if args.png is not None:
             title = f"{Path(args.source).name} -> {Path(args.target).name}: " + (
-                f"{result.num_inliers} inliers, fitness {result.fitness:.2f}" if result.converged else f"FAILED ({result.reason})"
+                f"{result.num_kept} kept, {result.num_inliers} in the consensus, fitness {result.fitness:.2f}" if result.converged else f"FAILED ({result.reason})"
             )
             render_registration_png(
                 args.png,
@@ -1352,7 +1509,8 @@ def run_register(args: argparse.Namespace) -> int:
         status = "registered" if result.converged else f"FAILED: {result.reason}"
         print(f"rmbp register: {status}")
         print(
-            f"  matches {result.num_putative} putative, {result.num_kept} kept, {result.num_inliers} inliers; "
+            f"  matches {result.num_putative} putative, {result.num_kept} kept, {int(inlier_mask(result).sum())} kept and agreeing, "
+            f"{result.num_inliers} in the consensus; "
             f"fitness {result.fitness:.3f}, inlier_rmse {result.inlier_rmse:.4f}"
         )
         print("  T_target_source =")

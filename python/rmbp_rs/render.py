@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._validate import as_float_matrix
+from rmbp_rs.io import publish_mode
 
 __all__ = ["render_registration_png", "write_aligned_ply"]
 
@@ -42,6 +43,7 @@ def _atomic_path(path: str | os.PathLike[str], protect: tuple[Path, ...], suffix
     os.close(handle)
     try:
         yield temporary
+        publish_mode(temporary)
         os.replace(temporary, final)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
@@ -158,7 +160,9 @@ def render_registration_png(
                     a, b = start_points[pairs[:, 0]], end_points[pairs[:, 1]]
                     segments = np.stack([np.stack([a @ u, a @ v], 1), np.stack([b @ u, b @ v], 1)], axis=1)
                     ax.add_collection(LineCollection(list(segments), colors=[color], linewidths=width, alpha=opacity))
-        ax.set_title(f"matches: {len(kept)} kept (green), {len(rejected)} rejected shown (red)")
+        # The same names as the text and JSON of `rmbp demo` / `rmbp register`: the green set is
+        # the kept matches that agree with the pose (`num_kept_agreeing`).
+        ax.set_title(f"matches: {len(kept)} kept and agreeing (green), {len(rejected)} others shown (red)")
     for ax in grid.ravel():
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xticks([])
@@ -166,8 +170,8 @@ def render_registration_png(
     handles = [
         plt.Line2D([], [], color=SOURCE_COLOR, marker="o", linestyle="", label="source"),
         plt.Line2D([], [], color=TARGET_COLOR, marker="o", linestyle="", label="target"),
-        plt.Line2D([], [], color=KEPT_COLOR, label="kept match"),
-        plt.Line2D([], [], color=REJECTED_COLOR, label="rejected match"),
+        plt.Line2D([], [], color=KEPT_COLOR, label="kept and agreeing with the pose"),
+        plt.Line2D([], [], color=REJECTED_COLOR, label="other putative match"),
     ]
     figure.legend(handles=handles, loc="lower center", ncol=4, frameon=False)
     if title:

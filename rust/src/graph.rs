@@ -19,8 +19,12 @@
 //! * **Rigidity check** (optional, beyond the paper; [`GraphParams::rigid`]): a rank-compatible
 //!   pair is compatible only if its two point distances agree, `| |p_i - p_j| - |q_i - q_j| | <=
 //!   tau * max(|p_i - p_j|, |q_i - q_j|)`, as any two true matches of a rigid motion do (up to
-//!   localisation noise). It is scale-free (a relative tolerance). A pair failing it gets no
-//!   edge (it is close in both clouds, so it cannot be incompatible either).
+//!   localisation noise). It is scale-free (a relative tolerance). With an absolute tolerance
+//!   ([`GraphParams::rigid_distance`], in the clouds' unit) the test is
+//!   `| |p_i - p_j| - |q_i - q_j| | <= eps` instead: localisation noise is a few millimetres
+//!   whatever the pair's distance, so a relative bound rejects close true pairs, whose residual is
+//!   a large fraction of their distance. A pair failing either gets no edge (it is close in both
+//!   clouds, so it cannot be incompatible either).
 //!
 //! Consequences for repeated points: two matches sharing a source point are close in the source
 //! cloud; they are compatible when their targets are near each other (rank < k), incompatible when
@@ -73,6 +77,9 @@ pub struct GraphParams {
     /// `| |p_i - p_j| - |q_i - q_j| | <= tau * max(|p_i - p_j|, |q_i - q_j|)`. `None`: ranks only
     /// (the paper).
     pub rigid: Option<f64>,
+    /// Absolute rigidity check: with `Some(eps)`, a pair is compatible only if
+    /// `| |p_i - p_j| - |q_i - q_j| | <= eps` (clouds' unit); takes the place of `rigid`.
+    pub rigid_distance: Option<f64>,
 }
 
 /// The RMBP graph in CSR form.
@@ -281,7 +288,12 @@ fn relation(
     } else {
         (s_ij || s_ji, t_ij || t_ji, (s_ij && t_ij) || (s_ji && t_ji))
     };
-    let compat = compat && params.rigid.is_none_or(|tau| (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt());
+    let compat = compat
+        && match (params.rigid_distance, params.rigid) {
+            (Some(eps), _) => (ds.sqrt() - dt.sqrt()).abs() <= eps,
+            (None, Some(tau)) => (ds.sqrt() - dt.sqrt()).abs() <= tau * ds.max(dt).sqrt(),
+            (None, None) => true,
+        };
     let far_t = || if t.far.radius_only { dt > ri.r2_target && dt > rj.r2_target } else { t.far(i, j, dt) };
     let far_s = || if s.far.radius_only { ds > ri.r2_source && ds > rj.r2_source } else { s.far(i, j, ds) };
     if compat {
@@ -345,7 +357,7 @@ fn merge_tags(cand: &mut [u64], table: &mut [u64], used: &mut Vec<u8>, merged: &
 pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &GraphParams) -> MatchGraph {
     assert_eq!(points_source.len(), points_target.len());
     let n = points_source.len();
-    let prof = crate::rmbp::profiling();
+    let prof = crate::profile::profiling();
     let t0 = std::time::Instant::now();
     let (ss, st) = rayon::join(|| Sites::new(points_source), || Sites::new(points_target));
     let t_sites = t0.elapsed();
@@ -632,6 +644,7 @@ mod tests {
                     mutual,
                     far: FarMethod::Exact,
                     rigid: None,
+                    rigid_distance: None,
                 };
                 let g = build_graph(&ps, &qs, &params);
                 let want = brute_graph(&ps, &qs, &params);
@@ -650,7 +663,7 @@ mod tests {
     fn sampled_far_with_small_cloud_is_exact() {
         let mut rng = Rng(23);
         let (ps, qs) = random_matches(&mut rng, 300, false, true);
-        let exact = GraphParams { k: 5, l: 100, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None };
+        let exact = GraphParams { k: 5, l: 100, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None, rigid_distance: None };
         let sampled = GraphParams { far: FarMethod::Sampled { q: 16, exact_below: 1000, seed: 3 }, ..exact };
         assert_eq!(build_graph(&ps, &qs, &exact), build_graph(&ps, &qs, &sampled));
     }
@@ -669,7 +682,7 @@ mod tests {
             ps.push([0.05, 0.0, 0.0]);
             qs.push([rng.uniform() * 20.0, rng.uniform() * 20.0, 0.0]);
         }
-        let params = GraphParams { k: 3, l: 20, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None };
+        let params = GraphParams { k: 3, l: 20, max_compatible: 10, max_incompatible: 50, mutual: false, far: FarMethod::Exact, rigid: None, rigid_distance: None };
         let g = build_graph(&ps, &qs, &params);
         assert_eq!(g.edges(), brute_graph(&ps, &qs, &params));
         // Every line match still has compatible edges to its line neighbours.
@@ -684,7 +697,7 @@ mod tests {
     fn caps_bound_degree() {
         let mut rng = Rng(9);
         let (ps, qs) = random_matches(&mut rng, 2000, false, true);
-        let params = GraphParams { k: 5, l: 100, max_compatible: 3, max_incompatible: 4, mutual: false, far: FarMethod::Sampled { q: 16, exact_below: 0, seed: 1 }, rigid: None };
+        let params = GraphParams { k: 5, l: 100, max_compatible: 3, max_incompatible: 4, mutual: false, far: FarMethod::Sampled { q: 16, exact_below: 0, seed: 1 }, rigid: None, rigid_distance: None };
         let g = build_graph(&ps, &qs, &params);
         assert!(g.max_degree <= 7);
         assert!(g.num_compatible > 0 && g.num_incompatible > 0);

@@ -8,17 +8,20 @@
 //! * [`graph`]: the RMBP graph of compatible and incompatible matches (paper section 4.1);
 //! * [`bp`]: loopy belief propagation on that graph (paper section 4.2);
 //! * [`rmbp`]: the filter that ties graph and belief propagation together;
+//! * [`authors`]: the authors' published RMBP, step by step, for users who need that method;
 //! * [`ransac`]: a rigid transform from the kept matches (3-point RANSAC + Kabsch refit).
 //!
 //! No module here depends on PyO3; the one binding file is `python.rs`, built only with the
 //! `python` feature (maturin turns it on).
 #![warn(missing_docs)]
 
+pub mod authors;
 pub mod bp;
 pub mod error;
 pub mod graph;
 pub mod matching;
 pub mod neighbors;
+mod profile;
 pub mod ransac;
 pub mod rmbp;
 pub mod rng;

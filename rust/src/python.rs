@@ -14,6 +14,7 @@ use pyo3::create_exception;
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
+use crate::authors::{self, AuthorsConfig};
 use crate::matching::{self, MatchOptions};
 use crate::ransac::{self, RansacConfig};
 use crate::rmbp::{self, RmbpConfig};
@@ -150,7 +151,7 @@ fn py_putative_matches<'py>(
 #[pyfunction]
 #[pyo3(name = "rmbp", signature = (points_source, points_target, prior, *, k, l, max_compatible, max_incompatible,
     lambda_, max_iterations, tolerance, belief_threshold, mutual_neighbors, cascade, cascade_min_matches,
-    cascade_k, cascade_max_incompatible, refine_rounds, rigid_tolerance, far_sample_rank, far_exact_below))]
+    cascade_k, cascade_max_incompatible, refine_rounds, rigid_tolerance, rigid_distance, consensus_distance, far_sample_rank, far_exact_below))]
 #[allow(clippy::too_many_arguments, clippy::type_complexity)]
 fn py_rmbp<'py>(
     py: Python<'py>,
@@ -172,6 +173,8 @@ fn py_rmbp<'py>(
     cascade_max_incompatible: Option<usize>,
     refine_rounds: usize,
     rigid_tolerance: Option<f64>,
+    rigid_distance: Option<f64>,
+    consensus_distance: Option<f64>,
     far_sample_rank: usize,
     far_exact_below: usize,
 ) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64)> {
@@ -194,10 +197,44 @@ fn py_rmbp<'py>(
         cascade_max_incompatible,
         refine_rounds,
         rigid_tolerance,
+        rigid_distance,
+        consensus_distance,
         far_sample_rank,
         far_exact_below,
     };
     let result = call_engine(py, move || rmbp::rmbp(&source, &target, prior.as_deref(), &config))?;
+    Ok((
+        result.belief.into_pyarray(py),
+        result.inliers.into_pyarray(py),
+        result.iterations,
+        result.converged,
+        result.num_compatible,
+        result.num_incompatible,
+        result.lambda,
+    ))
+}
+
+/// The authors' RMBP ([`crate::authors`]). Returns the same tuple as `rmbp`.
+#[pyfunction]
+#[pyo3(name = "rmbp_authors", signature = (points_source, points_target, prior, *, k, l, max_compatible, max_incompatible, max_iterations, belief_threshold))]
+#[allow(clippy::too_many_arguments, clippy::type_complexity)]
+fn py_rmbp_authors<'py>(
+    py: Python<'py>,
+    points_source: PyReadonlyArray2<'py, f64>,
+    points_target: PyReadonlyArray2<'py, f64>,
+    prior: Option<PyReadonlyArray1<'py, f64>>,
+    k: Option<usize>,
+    l: Option<usize>,
+    max_compatible: usize,
+    max_incompatible: usize,
+    max_iterations: usize,
+    belief_threshold: f64,
+) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64)> {
+    let source = points_from(py, "points_source", &points_source)?;
+    let target = points_from(py, "points_target", &points_target)?;
+    let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
+    let config = AuthorsConfig { k, l, max_compatible, max_incompatible, iterations: max_iterations, belief_threshold };
+    let result = call_engine(py, move || authors::authors_rmbp(&source, &target, prior.as_deref(), &config))?;
     Ok((
         result.belief.into_pyarray(py),
         result.inliers.into_pyarray(py),
@@ -283,6 +320,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(py_putative_matches, m)?)?;
     m.add_function(wrap_pyfunction!(py_rmbp, m)?)?;
+    m.add_function(wrap_pyfunction!(py_rmbp_authors, m)?)?;
     m.add_function(wrap_pyfunction!(py_ransac, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     Ok(())

@@ -11,6 +11,8 @@ use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
 use crate::error::check_finite;
 use crate::graph::{build_graph, GraphParams};
 use crate::neighbors::FarMethod;
+use crate::profile::profiling;
+use crate::ransac::{ransac, RansacConfig};
 use crate::{EngineError, Point3};
 
 /// Options of [`rmbp`]. `None` fields are derived from the number of matches N of the round
@@ -80,6 +82,18 @@ pub struct RmbpConfig {
     /// compatibility let small groups of outliers that happen to be rank-neighbours in both
     /// sparse clouds support each other in the last rounds. `None`: ranks only, as the paper.
     pub rigid_tolerance: Option<f64>,
+    /// Absolute rigidity check (see [`crate::graph::GraphParams::rigid_distance`]): pairs of
+    /// matches whose point distances differ by more than this, in the clouds' unit, are not
+    /// compatible; when set, `rigid_tolerance` is not used. Default `None` (the engine knows no
+    /// unit); the pipeline sets it from its voxel size.
+    pub rigid_distance: Option<f64>,
+    /// Consensus step, beyond the paper: with `Some(d)`, the kept set becomes the matches within
+    /// `d` (clouds' unit) of the rigid pose that RANSAC finds when it samples mostly from the
+    /// matches RMBP kept (weight 1, the others [`CONSENSUS_UNKEPT_WEIGHT`]) and counts support
+    /// over all of them: RMBP ranks, rigid geometry with a metric tolerance decides. `inliers`
+    /// is then that consensus set and no longer `belief >= belief_threshold`; beliefs are
+    /// unchanged. Default `None`.
+    pub consensus_distance: Option<f64>,
 }
 
 impl Default for RmbpConfig {
@@ -102,6 +116,8 @@ impl Default for RmbpConfig {
             cascade_k: Some(16),
             cascade_max_incompatible: Some(2),
             rigid_tolerance: Some(0.2),
+            rigid_distance: None,
+            consensus_distance: None,
         }
     }
 }
@@ -229,6 +245,9 @@ pub fn rmbp(
                 inliers[i as usize] = out.belief[pos] >= thr;
             }
             let (num_compatible, num_incompatible) = first.unwrap_or((0, 0));
+            if let Some(distance) = config.consensus_distance {
+                inliers = consensus(points_source, points_target, &inliers, distance)?;
+            }
             return Ok(RmbpResult {
                 belief,
                 inliers,
@@ -259,11 +278,21 @@ pub fn rmbp(
     }
 }
 
-/// Whether per-phase timings are printed to stderr (env var `RMBP_PROFILE` set).
-pub(crate) fn profiling() -> bool {
-    static P: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    *P.get_or_init(|| std::env::var_os("RMBP_PROFILE").is_some())
+/// Sampling weight of the matches RMBP did not keep, in the consensus step (kept ones weigh 1):
+/// small, so samples come from the kept matches, but not zero, so a true match RMBP dropped can
+/// still complete a sample (the pipeline's `SolveConfig.unkept_weight` reasoning).
+pub const CONSENSUS_UNKEPT_WEIGHT: f64 = 0.02;
+
+/// The consensus step of [`RmbpConfig::consensus_distance`]: RANSAC (100k hypotheses at most,
+/// Open3D's edge-length check, least-squares refit, fixed seed) weighted towards `kept`.
+fn consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool], distance: f64) -> Result<Vec<bool>, EngineError> {
+    let weights: Vec<f64> = kept.iter().map(|&k| if k { 1.0 } else { CONSENSUS_UNKEPT_WEIGHT }).collect();
+    let config = RansacConfig { max_iterations: 100_000, seed: CONSENSUS_SEED, ..RansacConfig::default() };
+    Ok(ransac(points_source, points_target, distance, Some(&weights), &config)?.inliers)
 }
+
+/// Seed of the consensus step's sampler (fixed: the filter is deterministic).
+const CONSENSUS_SEED: u64 = 0xC0_4E_55_05;
 
 /// Default k: 5, below n. (The authors' min(5, 1% of n) only differs below 500 matches, where
 /// k = 1..4 left the deciding round of the cascade with too few compatible edges.)
@@ -290,6 +319,7 @@ fn graph_params(config: &RmbpConfig, m: usize) -> GraphParams {
         mutual: config.mutual_neighbors,
         far: FarMethod::Sampled { q: config.far_sample_rank, exact_below: config.far_exact_below, seed: FAR_SEED },
         rigid: config.rigid_tolerance,
+        rigid_distance: config.rigid_distance,
     }
 }
 
@@ -364,6 +394,24 @@ fn validate(
     }
     if config.cascade && config.cascade_min_matches < 2 {
         return Err(out_of_range("cascade_min_matches", config.cascade_min_matches, "an integer >= 2"));
+    }
+    if let Some(tau) = config.rigid_tolerance {
+        if !tau.is_finite() || tau <= 0.0 {
+            return Err(out_of_range("rigid_tolerance", tau, "a finite number > 0"));
+        }
+    }
+    if let Some(d) = config.consensus_distance {
+        if !d.is_finite() || d <= 0.0 {
+            return Err(out_of_range("consensus_distance", d, "a finite number > 0"));
+        }
+        if n < 3 {
+            return Err(out_of_range("consensus_distance", d, "None below 3 matches (a rigid pose needs 3)"));
+        }
+    }
+    if let Some(eps) = config.rigid_distance {
+        if !eps.is_finite() || eps <= 0.0 {
+            return Err(out_of_range("rigid_distance", eps, "a finite number > 0"));
+        }
     }
     if config.far_sample_rank == 0 {
         return Err(out_of_range("far_sample_rank", 0, "an integer >= 1"));

@@ -114,14 +114,14 @@ class Estimate:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _ours(filter_method: str = "rmbp", solver: str = "ransac") -> Callable[[PreparedPair], Estimate]:
+def _ours(filter_method: str = "rmbp", solver: str = "ransac", strict: bool = False) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
-        from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
+        from rmbp_rs.pipeline import STRICT_MIN_MARGIN, FilterConfig, RegistrationConfig, SolveConfig, register
 
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=FilterConfig(method=filter_method),  # type: ignore[arg-type]
-            solve=SolveConfig(method=solver),  # type: ignore[arg-type]
+            solve=SolveConfig(method=solver, min_margin=STRICT_MIN_MARGIN if strict else None),  # type: ignore[arg-type]
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
         result = register(*kp, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
@@ -132,7 +132,13 @@ def _ours(filter_method: str = "rmbp", solver: str = "ransac") -> Callable[[Prep
             kept=result.kept,
             num_inliers=result.num_inliers,
             reason=result.reason,
-            extra={"fitness": result.fitness},
+            extra={
+                "fitness": result.fitness,
+                "margin": result.margin,
+                "runner_up_support": result.parameters.get("runner_up_support"),
+                "chosen_keypoint_fitness": result.parameters.get("chosen_keypoint_fitness"),
+                "runner_up_keypoint_fitness": result.parameters.get("runner_up_keypoint_fitness"),
+            },
         )
 
     return run
@@ -195,6 +201,7 @@ def _kiss_matcher(pair: PreparedPair) -> Estimate:
 # name -> (runner, package it needs or None)
 REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | None]] = {
     "ours": (_ours(), None),
+    "ours-strict": (_ours(strict=True), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),
     "ours-none": (_ours(filter_method="none"), None),
     "ours-fgr": (_ours(solver="fgr"), "open3d"),
@@ -249,11 +256,17 @@ def _filter_then_ransac(select: Callable[[NDArray[np.float64], NDArray[np.float6
     return run
 
 
-def _rmbp_select(config: RMBPConfig) -> Callable[..., NDArray[np.bool_]]:
+def _rmbp_select(config: RMBPConfig, *, rigid_fraction: float | None = None, consensus: bool = False) -> Callable[..., NDArray[np.bool_]]:
+    """RMBP with `config`; with `rigid_fraction`, its absolute rigidity test at that fraction of
+    the inlier distance; with `consensus`, its consensus step at the inlier distance."""
+
     def select(p: NDArray[np.float64], q: NDArray[np.float64], distance: float, ratio_pass: NDArray[np.bool_] | None) -> NDArray[np.bool_]:
         from rmbp_rs._engine import rmbp
 
-        return np.asarray(rmbp(p, q, config=config).inliers, dtype=bool)
+        used = config if rigid_fraction is None else dataclasses.replace(config, rigid_distance=rigid_fraction * distance)
+        if consensus:
+            used = dataclasses.replace(used, consensus_distance=distance)
+        return np.asarray(rmbp(p, q, config=used).inliers, dtype=bool)
 
     return select
 
@@ -347,8 +360,17 @@ def _engine_ransac_alone(p: NDArray[np.float64], q: NDArray[np.float64], distanc
 
 # name -> (runner(points_source, points_target, distance, ratio_pass) -> Filtered, package or None)
 CORRESPONDENCE_METHODS: dict[str, tuple[Callable[..., Filtered], str | None]] = {
-    "rmbp": (_filter_then_ransac(_rmbp_select(RMBPConfig())), None),
+    # RMBP with units, as a user filtering correspondences would run it (`rmbp filter
+    # --rigid-tolerance 0.075 --consensus 0.1`): the absolute rigidity test at 0.75 x the suite's
+    # inlier distance (the pipeline's 1.5 voxels for 0.1 m at 5 cm voxels) and the consensus step
+    # at the inlier distance every solver here uses. `rmbp-no-consensus` drops the consensus
+    # step, `rmbp-relative` is the engine's unit-less default (relative tolerance 0.2),
+    # `rmbp-scale-free` ranks only.
+    "rmbp": (_filter_then_ransac(_rmbp_select(RMBPConfig(), rigid_fraction=0.75, consensus=True)), None),
+    "rmbp-no-consensus": (_filter_then_ransac(_rmbp_select(RMBPConfig(), rigid_fraction=0.75)), None),
+    "rmbp-relative": (_filter_then_ransac(_rmbp_select(RMBPConfig())), None),
     "rmbp-paper": (_filter_then_ransac(_rmbp_select(paper_rmbp_config())), None),
+    "rmbp-authors": (_filter_then_ransac(_rmbp_select(RMBPConfig.authors())), None),
     "rmbp-scale-free": (_filter_then_ransac(_rmbp_select(RMBPConfig(rigid_tolerance=None))), None),
     "mutual": (_filter_then_ransac(_keep_all), None),
     "ratio": (_filter_then_ransac(_ratio_only), None),

@@ -59,7 +59,7 @@ ROW_FIELDS = (
 )
 OUTLIER_RATIOS = tuple(1 / 2**k for k in range(1, 10))  # 1/2 ... 1/512
 OUTLIER_TRUE_MATCHES = 150
-OUTLIER_METHODS = ("rmbp", "rmbp-scale-free", "rmbp-paper", "sc2pcr", "engine-ransac")
+OUTLIER_METHODS = ("rmbp", "rmbp-no-consensus", "rmbp-relative", "rmbp-scale-free", "rmbp-paper", "rmbp-authors", "sc2pcr", "engine-ransac")
 
 
 def empty_row(task: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,241 @@
+//! The authors' RMBP (zlthinker/RMBP, the program the paper's figures come from), as
+//! `DESIGN.md` describes its graph and belief propagation step by step, for users who need the
+//! published method rather than this library's defaults ([`crate::rmbp`]).
+//!
+//! 1. Per cloud, every match's point gets its `l` nearest points among the matched points of that
+//!    cloud (a k-d tree query of `l`, the point itself removed, so `l - 1` remain), in (distance,
+//!    index) order; a point absent from that list is "far".
+//! 2. Compatible candidates of match i: the matches among i's first `k` in the source list AND
+//!    among i's first `k` in the target list (one-directional lists), in index order, the first
+//!    `max_compatible` kept.
+//! 3. Incompatible candidates of i: the union of those two first-k sets; j is incompatible when it
+//!    is among i's first `k` in one cloud and absent from i's l-list in the other; in index
+//!    order, the first `max_incompatible` kept.
+//! 4. Edges are undirected and added once: every compatible edge first, then the incompatible
+//!    ones for pairs not already joined. A node's degree counts edges from both ends.
+//! 5. λ = exp(2 / largest degree); `F+` on compatible, `F-` on incompatible edges; unary
+//!    `(1 - p, p)`; messages start at (0.5, 0.5) and are updated synchronously
+//!    ([`crate::bp::belief_propagation`]); all `iterations` sweeps run (the program's stop test
+//!    never fires), and a match is kept when its belief is `>= belief_threshold`.
+//!
+//! Defaults as the authors' command line: k = min(5, 1% of N) (at least 1), l = clamp(2% of N,
+//! 100, 500), caps 10 and 50, 20 iterations, threshold 0.45. Like their program it refuses 100
+//! matches or fewer and drops matches that repeat an earlier match's point in either cloud
+//! (belief 0, not kept). Unlike their program (whose parallel message loop races) it is exactly
+//! repeatable.
+
+use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
+use crate::error::check_finite;
+use crate::graph::MatchGraph;
+use crate::neighbors::{Sites, SiteTree};
+use crate::rmbp::RmbpResult;
+use crate::{EngineError, Point3};
+use rayon::prelude::*;
+use std::collections::HashSet;
+
+/// Options of [`authors_rmbp`]; `None` k and l are derived from N as the authors do.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AuthorsConfig {
+    /// Neighbourhood size of the compatible test. `None`: min(5, N / 100), at least 1.
+    pub k: Option<usize>,
+    /// Length of the neighbour lists (the far test). `None`: clamp(N / 50, 100, 500).
+    pub l: Option<usize>,
+    /// Most compatible candidates per match.
+    pub max_compatible: usize,
+    /// Most incompatible candidates per match.
+    pub max_incompatible: usize,
+    /// Message-passing sweeps (all of them run).
+    pub iterations: usize,
+    /// A match is kept when its belief is >= this.
+    pub belief_threshold: f64,
+}
+
+impl Default for AuthorsConfig {
+    fn default() -> Self {
+        AuthorsConfig { k: None, l: None, max_compatible: 10, max_incompatible: 50, iterations: 20, belief_threshold: 0.45 }
+    }
+}
+
+/// The authors' program refuses this many matches or fewer.
+pub const MIN_MATCHES: usize = 101;
+
+fn invalid(name: &'static str, value: impl std::fmt::Display, expected: &str) -> EngineError {
+    EngineError::OutOfRange { name, value: value.to_string(), expected: expected.to_string() }
+}
+
+/// The first index of each distinct point (matches repeating an earlier point are dropped).
+fn first_occurrences(points: &[Point3]) -> Vec<bool> {
+    let sites = Sites::new(points);
+    let mut seen = vec![false; sites.len()];
+    sites
+        .site_of
+        .iter()
+        .map(|&s| {
+            let first = !seen[s as usize];
+            seen[s as usize] = true;
+            first
+        })
+        .collect()
+}
+
+/// Per point: its `l - 1` nearest other points, (distance, index) order.
+fn neighbour_lists(points: &[Point3], l: usize) -> Vec<Vec<u32>> {
+    let tree = SiteTree::new(points);
+    points
+        .par_iter()
+        .enumerate()
+        .map_init(Vec::new, |scratch, (i, p)| {
+            tree.nearest_other(p, i as u32, l - 1, scratch);
+            scratch.iter().map(|&(_, j)| j).collect()
+        })
+        .collect()
+}
+
+/// The authors' RMBP graph (steps 1-4 of the module doc) over distinct matches.
+pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usize, l: usize, max_compatible: usize, max_incompatible: usize) -> MatchGraph {
+    let n = points_source.len();
+    let list_s = neighbour_lists(points_source, l);
+    let list_t = neighbour_lists(points_target, l);
+    let mut compatible: Vec<(u32, u32)> = Vec::new();
+    let mut incompatible: Vec<(u32, u32)> = Vec::new();
+    for i in 0..n {
+        let first_s: &[u32] = &list_s[i][..k.min(list_s[i].len())];
+        let first_t: &[u32] = &list_t[i][..k.min(list_t[i].len())];
+        let in_s: HashSet<u32> = list_s[i].iter().copied().collect();
+        let in_t: HashSet<u32> = list_t[i].iter().copied().collect();
+        let mut both: Vec<u32> = first_s.iter().copied().filter(|j| first_t.contains(j)).collect();
+        both.sort_unstable();
+        for &j in both.iter().take(max_compatible) {
+            compatible.push((i as u32, j));
+        }
+        let mut union: Vec<u32> = first_s.iter().chain(first_t).copied().collect();
+        union.sort_unstable();
+        union.dedup();
+        let contradicted = union
+            .into_iter()
+            .filter(|j| (first_s.contains(j) && !in_t.contains(j)) || (first_t.contains(j) && !in_s.contains(j)));
+        for j in contradicted.take(max_incompatible) {
+            incompatible.push((i as u32, j));
+        }
+    }
+    let key = |(a, b): (u32, u32)| if a < b { (a, b) } else { (b, a) };
+    let mut joined: HashSet<(u32, u32)> = HashSet::new();
+    let mut edges: Vec<(u32, u32, bool)> = Vec::new();
+    for (pairs, kind) in [(compatible, true), (incompatible, false)] {
+        for pair in pairs {
+            let (a, b) = key(pair);
+            if joined.insert((a, b)) {
+                edges.push((a, b, kind));
+            }
+        }
+    }
+    let mut graph = MatchGraph::from_edges(n, &edges);
+    graph.num_compatible = edges.iter().filter(|e| e.2).count();
+    graph.num_incompatible = edges.len() - graph.num_compatible;
+    graph
+}
+
+/// Runs the authors' RMBP on matches `points_source[i] <-> points_target[i]` with priors
+/// `prior[i]` (0.5 when `None`).
+pub fn authors_rmbp(
+    points_source: &[Point3],
+    points_target: &[Point3],
+    prior: Option<&[f64]>,
+    config: &AuthorsConfig,
+) -> Result<RmbpResult, EngineError> {
+    let n = points_source.len();
+    if points_target.len() != n {
+        return Err(EngineError::Shape { name: "points_target", expected: format!("({n}, 3)"), actual: format!("({}, 3)", points_target.len()) });
+    }
+    check_finite("points_source", points_source.iter().flatten().copied())?;
+    check_finite("points_target", points_target.iter().flatten().copied())?;
+    if let Some(p) = prior {
+        if p.len() != n {
+            return Err(EngineError::Shape { name: "prior", expected: format!("({n},)"), actual: format!("({},)", p.len()) });
+        }
+        if let Some(bad) = p.iter().find(|v| !(0.0..=1.0).contains(*v)) {
+            return Err(invalid("prior", bad, "values in [0, 1]"));
+        }
+    }
+    if config.iterations == 0 {
+        return Err(invalid("max_iterations", 0, "an integer >= 1"));
+    }
+    if !(0.0..=1.0).contains(&config.belief_threshold) {
+        return Err(invalid("belief_threshold", config.belief_threshold, "a number in [0, 1]"));
+    }
+    let keep: Vec<bool> = first_occurrences(points_source).into_iter().zip(first_occurrences(points_target)).map(|(a, b)| a && b).collect();
+    let rows: Vec<u32> = (0..n as u32).filter(|&i| keep[i as usize]).collect();
+    let m = rows.len();
+    if m < MIN_MATCHES {
+        return Err(EngineError::Shape {
+            name: "points_source",
+            expected: format!("more than {} matches with distinct points (the authors' program refuses fewer)", MIN_MATCHES - 1),
+            actual: format!("{m} of {n}"),
+        });
+    }
+    let k = config.k.unwrap_or((m / 100).clamp(1, 5));
+    let l = config.l.unwrap_or((m / 50).clamp(100, 500));
+    if k == 0 || k >= l || l > m {
+        return Err(invalid("k", format!("{k} (l = {l})"), &format!("1 <= k < l <= {m}")));
+    }
+    let ps: Vec<Point3> = rows.iter().map(|&i| points_source[i as usize]).collect();
+    let pt: Vec<Point3> = rows.iter().map(|&i| points_target[i as usize]).collect();
+    let graph = authors_graph(&ps, &pt, k, l, config.max_compatible, config.max_incompatible);
+    let lambda = simon_lambda(graph.max_degree);
+    let unary: Vec<f64> = rows.iter().map(|&i| unary_log_odds(prior.map_or(0.5, |p| p[i as usize]))).collect();
+    // tolerance 0: every sweep runs, as in the authors' program.
+    let out = belief_propagation(&graph, &unary, &BpOptions { lambda, max_iterations: config.iterations, tolerance: 0.0 });
+    let mut belief = vec![0.0; n];
+    for (r, &i) in rows.iter().enumerate() {
+        belief[i as usize] = out.belief[r];
+    }
+    let inliers = (0..n).map(|i| keep[i] && belief[i] >= config.belief_threshold).collect();
+    Ok(RmbpResult {
+        belief,
+        inliers,
+        iterations: out.iterations,
+        converged: out.converged,
+        num_compatible: graph.num_compatible,
+        num_incompatible: graph.num_incompatible,
+        lambda,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::TestRng as Rng;
+
+    fn brute_lists(points: &[Point3], l: usize) -> Vec<Vec<u32>> {
+        (0..points.len())
+            .map(|i| {
+                let mut others: Vec<(f64, u32)> = (0..points.len())
+                    .filter(|&j| j != i)
+                    .map(|j| (crate::neighbors::dist2(&points[i], &points[j]), j as u32))
+                    .collect();
+                others.sort_by(|a, b| a.partial_cmp(b).unwrap());
+                others.into_iter().take(l - 1).map(|(_, j)| j).collect()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn neighbour_lists_match_brute_force() {
+        let mut rng = Rng::new(7);
+        let pts: Vec<Point3> = (0..400).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        assert_eq!(neighbour_lists(&pts, 100), brute_lists(&pts, 100));
+    }
+
+    #[test]
+    fn refuses_small_inputs_and_drops_repeats() {
+        let mut rng = Rng::new(3);
+        let ps: Vec<Point3> = (0..100).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        let err = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap_err();
+        assert_eq!(err.argument(), "points_source");
+        let mut ps: Vec<Point3> = (0..300).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        ps[5] = ps[4];
+        let out = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap();
+        assert_eq!(out.belief[5], 0.0);
+        assert!(!out.inliers[5]);
+    }
+}

@@ -1,0 +1,188 @@
+"""Registration a user can trust: the absolute rigidity test, the verdict's margin against the
+best pose of another basin, and the CLI's outputs (names, permissions)."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+
+import numpy as np
+import pytest
+
+import rmbp_rs
+from rmbp_rs import InvalidInputError, RMBPConfig, SolveConfig
+from rmbp_rs.cli import main
+from rmbp_rs.io import write_match_file
+from rmbp_rs.pipeline import _other_basins
+from rmbp_rs.stress import match_quality
+from test_rmbp import room_matches
+
+
+def _noisy(inlier_ratio: float, seed: int, sigma: float = 0.02):
+    """Stress matches whose true targets carry `sigma` of localisation noise per axis."""
+    matches = room_matches(inlier_ratio, seed=seed)
+    target = matches.points_target.copy()
+    noise = np.random.default_rng(seed + 100).normal(0.0, sigma, size=(int(matches.is_inlier.sum()), 3))
+    target[matches.is_inlier] += noise
+    return matches.points_source, target, matches.is_inlier
+
+
+def test_absolute_rigidity_keeps_noisy_true_matches():
+    p, q, is_true = _noisy(1 / 16, seed=3)
+    relative = match_quality(rmbp_rs.rmbp(p, q).inliers, is_true)
+    absolute = match_quality(rmbp_rs.rmbp(p, q, config=RMBPConfig(rigid_distance=0.075)).inliers, is_true)
+    assert absolute.inlier_recall > relative.inlier_recall, (absolute, relative)
+    assert absolute.inlier_precision >= 0.95 and absolute.inlier_recall >= 0.8, absolute  # 0.99 / 0.82 here
+
+
+def test_absolute_rigidity_is_invariant_to_rigid_motion_of_a_cloud():
+    p, q, _ = _noisy(1 / 8, seed=4)
+    config = RMBPConfig(rigid_distance=0.075)
+    from rmbp_rs.demo import rotation_about
+
+    R = rotation_about(np.array([1.0, -0.4, 0.3]), 70.0)
+    moved = q @ R.T + np.array([3.0, -1.0, 0.5])
+    a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(p, moved, config=config)
+    # Ranks and distances are the same up to rounding; the beliefs barely move.
+    assert np.abs(a.belief - b.belief).max() < 1e-6
+
+
+@pytest.mark.parametrize("value", [0.0, -0.1, float("nan"), float("inf"), True])
+def test_rigid_distance_is_validated(value):
+    with pytest.raises(InvalidInputError, match="rigid_distance"):
+        RMBPConfig(rigid_distance=value)
+
+
+def test_other_basins_is_the_rms_displacement(rng):
+    keypoints = rng.uniform(-1, 1, size=(200, 3)) * [2.0, 1.0, 0.5] + [1.0, 2.0, 3.0]
+    from rmbp_rs.demo import rotation_about
+
+    hypotheses = np.tile(np.eye(4), (6, 1, 1))
+    for h in range(1, 6):
+        hypotheses[h, :3, :3] = rotation_about(rng.normal(size=3), 3.0 * h)
+        hypotheses[h, :3, 3] = rng.normal(scale=0.05 * h, size=3)
+    moved = np.einsum("hij,nj->hni", hypotheses[:, :3, :3], keypoints) + hypotheses[:, None, :3, 3]
+    rms = np.sqrt(np.mean(np.sum((moved - moved[2]) ** 2, axis=2), axis=1))
+    for distance in (0.05, 0.2, 0.5):
+        np.testing.assert_array_equal(_other_basins(hypotheses, 2, keypoints, distance), rms > distance)
+
+
+@pytest.mark.parametrize("value", [-0.1, 1.0, 2, True, "0.3"])
+def test_min_margin_is_validated(value):
+    with pytest.raises(InvalidInputError, match="min_margin"):
+        SolveConfig(min_margin=value)
+
+
+def test_runner_up_is_the_best_fitting_pose_of_another_basin(demo_pair):
+    from rmbp_rs.pipeline import SolveResult, _runner_up
+
+    src, ref, T_truth = demo_pair
+    keypoints_source, keypoints_target = src[::20], ref[::20]
+    near, far, weak = T_truth.copy(), T_truth.copy(), T_truth.copy()
+    near[:3, 3] += [0.02, 0.0, 0.0]  # same basin as the truth (2 cm away)
+    far[:3, 3] += [0.6, 0.0, 0.0]  # another basin (60 cm away)
+    weak[:3, 3] += [0.0, 0.8, 0.0]  # another basin, but too little support to count
+    first = SolveResult(
+        T_target_source=T_truth, inliers=np.zeros(0, dtype=bool), iterations=1, max_correspondence_distance=0.075,
+        hypotheses=np.stack([T_truth, near, far, weak]), hypothesis_support=np.array([300, 280, 40, 5]),
+    )
+    parameters: dict = {}
+    common = dict(distance=0.075, basin_distance=0.3, min_support=20, chosen_support=300, rival_support_ratio=0.1)
+    margin, T_runner_up = _runner_up(T_truth, first, keypoints_source, keypoints_target, **common, parameters=parameters)
+    fitness, _ = rmbp_rs.pipeline.keypoint_fitness(keypoints_source, keypoints_target, np.stack([T_truth, far]), max_correspondence_distance=0.075)
+    np.testing.assert_array_equal(T_runner_up, far)
+    assert margin == pytest.approx((fitness[0] - fitness[1]) / fitness[0]) and 0.0 < margin < 1.0
+    assert parameters["runner_up_keypoint_fitness"] == pytest.approx(fitness[1])
+    # No other basin with support: margin 1, no runner-up.
+    alone = SolveResult(
+        T_target_source=T_truth, inliers=np.zeros(0, dtype=bool), iterations=1, max_correspondence_distance=0.075,
+        hypotheses=np.stack([T_truth, near, weak]), hypothesis_support=np.array([300, 280, 5]),
+    )
+    assert _runner_up(T_truth, alone, keypoints_source, keypoints_target, **common, parameters={}) == (1.0, None)
+    # A rival with too little support next to the chosen pose's does not compete either.
+    common["rival_support_ratio"] = 0.5
+    assert _runner_up(T_truth, first, keypoints_source, keypoints_target, **common, parameters={}) == (1.0, None)
+
+
+def test_margin_below_min_margin_is_an_honest_failure(demo_pair):
+    src, ref, _ = demo_pair
+    result = rmbp_rs.register(src, ref)
+    assert result.converged and result.margin is not None
+    # With min_margin above the measured margin (capped at 0.999: a margin of 1 means no rival
+    # at all) the same pose is reported as a failure only when a rival exists.
+    strict = rmbp_rs.register(src, ref, config=rmbp_rs.RegistrationConfig(solve=SolveConfig(min_margin=0.999)))
+    assert strict.converged == (result.margin >= 0.999)
+    np.testing.assert_allclose(strict.T_target_source, result.T_target_source)
+    if not strict.converged:
+        assert "does not single out one pose" in strict.reason and "min_margin = 0.999" in strict.reason
+
+
+def test_a_clear_pair_passes_the_margin_test(demo_pair):
+    src, ref, _ = demo_pair
+    result = rmbp_rs.register(src, ref)
+    assert result.converged and result.margin is not None and result.margin >= 0.3
+
+
+def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):
+    p, q, _ = _noisy(1 / 8, seed=2)
+    path = tmp_path / "m.txt"
+    write_match_file(path, p, q, np.full(len(p), 0.5))
+    assert main(["filter", str(path), "-o", str(tmp_path / "a.txt"), "--rigid-tolerance", "0.075", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["rigid_distance"] == 0.075
+    expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig(rigid_distance=0.075))
+    assert summary["num_kept"] == int(expected.inliers.sum())
+    assert main(["filter", str(path), "-o", str(tmp_path / "b.txt"), "--scale-free", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None
+    assert main(["filter", str(path), "--rigid-tolerance", "-1"]) == 2
+    assert "rigid_distance" in capsys.readouterr().err
+    assert main(["filter", str(path), "--rigid-tolerance", "0.1", "--scale-free"]) == 2
+
+
+def test_written_files_get_the_umask_permissions(tmp_path, demo_pair):
+    src, ref, _ = demo_pair
+    np.savetxt(tmp_path / "src.xyz", src[::4])
+    np.savetxt(tmp_path / "ref.xyz", ref[::4])
+    previous = os.umask(0o022)
+    try:
+        status = main(
+            ["register", str(tmp_path / "src.xyz"), str(tmp_path / "ref.xyz"), "--png", str(tmp_path / "out.png"),
+             "--json", str(tmp_path / "out.json"), "--quiet"]
+        )
+    finally:
+        os.umask(previous)
+    assert status in (0, 1)
+    for name in ("out.png", "out.json"):
+        assert stat.S_IMODE((tmp_path / name).stat().st_mode) == 0o644, name
+
+
+def test_consensus_step_keeps_the_true_matches_of_one_pose():
+    p, q, is_true = _noisy(1 / 32, seed=6)
+    plain = match_quality(rmbp_rs.rmbp(p, q, config=RMBPConfig(rigid_distance=0.075)).inliers, is_true)
+    config = RMBPConfig(rigid_distance=0.075, consensus_distance=0.1)
+    result = rmbp_rs.rmbp(p, q, config=config)
+    consensus = match_quality(result.inliers, is_true)
+    assert consensus.inlier_recall > plain.inlier_recall and consensus.inlier_recall >= 0.95, (consensus, plain)
+    assert consensus.inlier_precision >= 0.9, consensus
+    # Beliefs are RMBP's own; only the kept set changes. Deterministic.
+    np.testing.assert_array_equal(result.belief, rmbp_rs.rmbp(p, q, config=RMBPConfig(rigid_distance=0.075)).belief)
+    np.testing.assert_array_equal(result.inliers, rmbp_rs.rmbp(p, q, config=config).inliers)
+
+
+@pytest.mark.parametrize("value", [0.0, -1.0, float("nan")])
+def test_consensus_distance_is_validated(value):
+    with pytest.raises(InvalidInputError, match="consensus_distance"):
+        RMBPConfig(consensus_distance=value)
+
+
+def test_filter_consensus_flag(tmp_path, capsys):
+    p, q, _ = _noisy(1 / 8, seed=2)
+    path = tmp_path / "m.txt"
+    write_match_file(path, p, q, np.full(len(p), 0.5))
+    assert main(["filter", str(path), "-o", str(tmp_path / "c.txt"), "--rigid-tolerance", "0.075", "--consensus", "0.1", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig(rigid_distance=0.075, consensus_distance=0.1))
+    assert summary["consensus_distance"] == 0.1 and summary["num_kept"] == int(expected.inliers.sum())
+    assert main(["filter", str(path), "--preset", "authors", "--consensus", "0.1"]) == 2
