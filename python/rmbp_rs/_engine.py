@@ -180,31 +180,24 @@ def rmbp(
     if config.l is not None and config.l >= count:
         raise InvalidInputError(f"RMBPConfig.l: expected l < number of matches {count}, got {config.l}")
     prior_array = None if prior is None else as_float_vector("prior", prior, length=count, low=0.0, high=1.0)
-    if config.algorithm == "authors":
-        outcome = _core.rmbp_authors(
-            source,
-            target,
-            prior_array,
-            k=config.k,
-            l=config.l,
-            max_compatible=config.max_compatible,
-            max_incompatible=config.max_incompatible,
-            max_iterations=config.max_iterations,
-            belief_threshold=config.belief_threshold,
-        )
-        return RMBPResult(*outcome)
-    belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda_ = _core.rmbp(
-        source,
-        target,
-        prior_array,
+    # What both algorithms take; the authors' takes nothing else.
+    shared = dict(
         k=config.k,
         l=config.l,
         max_compatible=config.max_compatible,
         max_incompatible=config.max_incompatible,
-        lambda_=config.lambda_,
         max_iterations=config.max_iterations,
-        tolerance=config.tolerance,
         belief_threshold=config.belief_threshold,
+    )
+    if config.algorithm == "authors":
+        return RMBPResult(*_core.rmbp_authors(source, target, prior_array, **shared))
+    outcome = _core.rmbp(
+        source,
+        target,
+        prior_array,
+        **shared,
+        lambda_=config.lambda_,
+        tolerance=config.tolerance,
         mutual_neighbors=config.mutual_neighbors,
         cascade=config.cascade,
         cascade_min_matches=config.cascade_min_matches,
@@ -217,15 +210,7 @@ def rmbp(
         far_sample_rank=config.far_sample_rank,
         far_exact_below=config.far_exact_below,
     )
-    return RMBPResult(
-        belief=belief,
-        inliers=inliers,
-        iterations=iterations,
-        converged=converged,
-        num_compatible=num_compatible,
-        num_incompatible=num_incompatible,
-        lambda_=lambda_,
-    )
+    return RMBPResult(*outcome)
 
 
 def ransac(

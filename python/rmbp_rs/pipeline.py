@@ -240,11 +240,15 @@ class FilterConfig:
         sampling_weights: give RANSAC the RMBP beliefs of the kept matches as sampling weights.
         rigid_distance_factor: RMBP's rigidity test with an absolute tolerance of this many voxel
             sizes (`RMBPConfig.rigid_distance`, in the clouds' unit), unless `rmbp` sets one
-            itself. `None`: `rmbp`'s own test (relative `rigid_tolerance` by default). 1.5 (the
-            solver's inlier distance): on the stress generator (3DMatch demo pair, 150 true
-            matches with 2 cm of noise per axis, ratios 1/4-1/256, 3 seeds) inlier recall rose from
-            0.81/0.87/0.82/0.74/0.58 (relative 0.2) to 0.96/0.99/0.95/0.92/0.85 at IP >= 0.95;
-            1 and 2 voxels gave 0.92-0.83 and 0.97-0.82 (benches/RESULTS.md).
+            itself. `None` (default): `rmbp`'s own test (relative `rigid_tolerance` 0.2). As a
+            filter the absolute test is better: at 1.5 voxels (the solver's inlier distance), on
+            the stress generator (3DMatch demo pair, 150 true matches with 2 cm of noise per axis,
+            ratios 1/4-1/256, 3 seeds) inlier recall rose from 0.81/0.87/0.82/0.74/0.58 (relative
+            0.2) to 0.96/0.99/0.95/0.92/0.85 at IP >= 0.95 (1 and 2 voxels: 0.92-0.83 and
+            0.97-0.82). But the pipeline registered fewer pairs with it: 77 against 79 of the 90
+            generated-room pairs it was tuned on, and on the decoy scene of
+            `tests/test_pipeline.py` it kept 7 decoy matches (2 with the relative test), so the
+            solve never proposed the true pose (benches/RESULTS.md).
         consensus_factor: RMBP's consensus step (`RMBPConfig.consensus_distance`) at this many
             voxel sizes, unless `rmbp` sets one itself: the kept set becomes the matches within it
             of the rigid pose best supported by samples drawn from RMBP's kept matches. `None`:
@@ -260,7 +264,7 @@ class FilterConfig:
     rmbp: RMBPConfig = RMBPConfig()
     prior: Literal["uniform", "descriptor"] = "uniform"
     sampling_weights: bool = False
-    rigid_distance_factor: float | None = 1.5
+    rigid_distance_factor: float | None = None
     consensus_factor: float | None = None
 
     def __post_init__(self) -> None:
@@ -311,6 +315,15 @@ class SolveConfig:
             Open3D's feature RANSAC scores every hypothesis; it measures overlap, which wrong
             poses rarely fake, where support among 2-6% true matches often favours a wrong pose.
             `"support"`: the hypothesis with most support (plain RANSAC).
+        uniform_stream: with `consensus="nearest"`, also run RANSAC with samples drawn uniformly
+            from every candidate (as Open3D's feature RANSAC does) and let its hypotheses compete
+            with the weighted stream's (same budget and rules, `verify` picks among all). Without
+            it, when the filter keeps mostly wrong matches, the weighted stream settles on their
+            basin: on the decoy scene of `tests/test_pipeline.py` (60 decoy matches, 40 true) the
+            filter kept 7 decoys and the true pose was never proposed (with the absolute rigidity
+            test, `FilterConfig.rigid_distance_factor=1.5`). Off by default: on the 90
+            generated-room pairs it cost 6 registrations (72 against 78 of 90), because keypoint
+            fitness then prefers wrong poses the uniform samples propose (floors, repeated boxes).
         basin_factor: with `verify="fitness"`, two hypotheses lie in different basins when they
             move the source keypoints apart by more than this many voxel sizes (RMS; 6 x 5 cm =
             0.3 m, the translation bound of the field's RE/TE success test). The best hypothesis of
@@ -320,11 +333,9 @@ class SolveConfig:
             `(f_best - f_runner_up) / f_best >= min_margin`; otherwise `converged=False` with the
             margin and the runner-up in the reason. `None` (default): no margin test; the margin
             is still reported. `STRICT_MIN_MARGIN` (0.3), with `rival_support_ratio`, was chosen on
-            90 pairs of six generated rooms
-            (`rmbp_rs.synthetic`, 300 frames each, none of the harness's data): 8 of the 12 wrong
-            poses there had a rival of margin 0.06-0.29 and at least 0.93 x their support; the
-            right poses had no such rival (one had a rival of margin 0.03 but 0.79 x the support).
-            Verdict precision there 78/90 -> 78/82, no right pose given up (benches/RESULTS.md).
+            90 pairs of six generated rooms (`rmbp_rs.synthetic`, 300 frames each, none of the
+            harness's data), from the margins and rival supports measured there: verdict
+            precision 79/90 -> 79/85, no right pose given up (benches/RESULTS.md).
             It is not the default because on the harness's 7-Scenes pairs it also turned one
             right pose of 17 above 30% overlap into a failure (a rival with 0.94 x the support and
             a margin of 0.08): the gain in verdict precision there is in `benches/REPORT.md`
@@ -343,6 +354,7 @@ class SolveConfig:
     consensus: Literal["nearest", "putative", "kept"] = "nearest"
     unkept_weight: float = 0.02
     verify: Literal["fitness", "support"] = "fitness"
+    uniform_stream: bool = False
     basin_factor: float = 6.0
     min_margin: float | None = None
     rival_support_ratio: float = 0.85
@@ -359,6 +371,7 @@ class SolveConfig:
         ):
             raise _fail("SolveConfig", "unkept_weight", "a number in [0, 1]", self.unkept_weight)
         _choice("SolveConfig", "verify", self.verify, ("fitness", "support"))
+        _boolean("SolveConfig", "uniform_stream", self.uniform_stream)
         _positive("SolveConfig", "basin_factor", self.basin_factor)
         _positive("SolveConfig", "rival_support_ratio", self.rival_support_ratio)
         if self.min_margin is not None and (
@@ -1206,6 +1219,19 @@ def register(
             pool_source = keypoints_source[pool[:, 0]]
             pool_target = keypoints_target[pool[:, 1]]
             every = solve(pool_source, pool_target, solve_config, max_correspondence_distance=distance, sampling_weights=sample_weights)
+            if solve_config.uniform_stream and on_nearest:
+                # A second stream of samples drawn uniformly from the whole candidate set, as a
+                # plain RANSAC (Open3D's) draws them: when the filter kept mostly wrong matches,
+                # the weighted stream settles on their basin and never proposes the true pose.
+                plain = solve(pool_source, pool_target, solve_config, max_correspondence_distance=distance)
+                every = replace(
+                    every,
+                    iterations=every.iterations + plain.iterations,
+                    hypotheses=np.concatenate([every.hypotheses, plain.hypotheses]),
+                    hypothesis_support=np.concatenate([every.hypothesis_support, plain.hypothesis_support]),
+                )
+                if plain.num_inliers > every.num_inliers:
+                    every = replace(every, T_target_source=plain.T_target_source)
             T_chosen, hypothesis_fitness = every.T_target_source, None
             if solve_config.verify == "fitness" and len(every.hypotheses) > 1:
                 hypothesis_fitness, hypothesis_rmse = keypoint_fitness(

@@ -39,8 +39,10 @@
 //! 1,200 matches at ratio 1/8): inlier recall 0.45 without the cap, 0.87 with it, 0.77 with no
 //! copies at all.
 //!
-//! **Caps.** Each node ranks its candidate edges, compatible ones by `|p_i - p_j|^2 + |q_i - q_j|^2`,
-//! incompatible ones by the squared distance in the cloud where the pair is close (ties by the other
+//! **Caps.** Each node ranks its candidate edges, compatible ones by `|p_i - p_j|^2 / u_S +
+//! |q_i - q_j|^2 / u_T` (u_C the mean `r_l^2` of cloud C, so that scaling one cloud changes nothing),
+//! incompatible ones by the squared distance in the cloud where the pair is close, over that cloud's
+//! u (ties by the other
 //! node's index), and selects the first `max_compatible` / `max_incompatible`. An edge is kept when
 //! *both* endpoints select it, so every degree is at most `max_compatible + max_incompatible` and the
 //! result does not depend on processing order.
@@ -209,6 +211,20 @@ struct Cloud<'a> {
     sites: &'a Sites,
     knn: KnnLists,
     far: FarThresholds,
+    /// 1 / the cloud's mean finite `r_l^2`: compatible candidates are ranked by
+    /// `|p_i - p_j|^2 * unit_s + |q_i - q_j|^2 * unit_t`, so that scaling one cloud (an SfM
+    /// reconstruction of arbitrary scale) does not change which edges the caps keep.
+    unit: f64,
+}
+
+/// 1 / the mean of the finite radii (1 when there is none: tiny clouds, where no pair is far).
+fn unit_of(far: &FarThresholds) -> f64 {
+    let (sum, count) = far.r2.iter().filter(|r| r.is_finite() && **r > 0.0).fold((0.0, 0usize), |(s, c), &r| (s + r, c + 1));
+    if count == 0 {
+        1.0
+    } else {
+        count as f64 / sum
+    }
 }
 
 impl Cloud<'_> {
@@ -297,11 +313,11 @@ fn relation(
     let far_t = || if t.far.radius_only { dt > ri.r2_target && dt > rj.r2_target } else { t.far(i, j, dt) };
     let far_s = || if s.far.radius_only { ds > ri.r2_source && ds > rj.r2_source } else { s.far(i, j, ds) };
     if compat {
-        Some((true, ds + dt, 0))
+        Some((true, ds * s.unit + dt * t.unit, 0))
     } else if close_s && far_t() {
-        Some((false, ds, if repeated { s.sites.site_of[j] as u64 } else { 0 }))
+        Some((false, ds * s.unit, if repeated { s.sites.site_of[j] as u64 } else { 0 }))
     } else if close_t && far_s() {
-        Some((false, dt, if repeated { (1 << 32) | t.sites.site_of[j] as u64 } else { 1 << 32 }))
+        Some((false, dt * t.unit, if repeated { (1 << 32) | t.sites.site_of[j] as u64 } else { 1 << 32 }))
     } else {
         None
     }
@@ -365,8 +381,9 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
     let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
-    let s = Cloud { identity: ss.len() == n, sites: &ss, knn: knn_s, far: far_s };
-    let t = Cloud { identity: st.len() == n, sites: &st, knn: knn_t, far: far_t };
+    let (unit_s, unit_t) = (unit_of(&far_s), unit_of(&far_t));
+    let s = Cloud { identity: ss.len() == n, sites: &ss, knn: knn_s, far: far_s, unit: unit_s };
+    let t = Cloud { identity: st.len() == n, sites: &st, knn: knn_t, far: far_t, unit: unit_t };
     let repeated = !(s.identity && t.identity);
     let records: Vec<Record> = (0..n)
         .into_par_iter()
@@ -533,10 +550,12 @@ mod tests {
     fn brute_graph(ps: &[Point3], pt: &[Point3], p: &GraphParams) -> Vec<(u32, u32, bool)> {
         let n = ps.len();
         // Site-level ranks by sorting.
-        let ranks = |pts: &[Point3]| -> (Vec<u32>, Vec<Vec<usize>>) {
+        // Site ranks by sorting, and the caps' unit: 1 / mean r_l^2 (distance to the rank-l site).
+        let ranks = |pts: &[Point3]| -> (Vec<u32>, Vec<Vec<usize>>, f64) {
             let sites = Sites::new(pts);
             let sn = sites.len();
             let mut rank = vec![vec![usize::MAX; sn]; sn];
+            let (mut sum, mut count) = (0.0, 0usize);
             for a in 0..sn {
                 let mut others: Vec<(f64, usize)> =
                     (0..sn).filter(|&b| b != a).map(|b| (dist2(&sites.positions[a], &sites.positions[b]), b)).collect();
@@ -544,11 +563,15 @@ mod tests {
                 for (r, &(_, b)) in others.iter().enumerate() {
                     rank[a][b] = r;
                 }
+                if p.l + 2 <= sn && others[p.l].0 > 0.0 {
+                    sum += others[p.l].0;
+                    count += 1;
+                }
             }
-            (sites.site_of.clone(), rank)
+            (sites.site_of.clone(), rank, if count == 0 { 1.0 } else { count as f64 / sum })
         };
-        let (so, rs) = ranks(ps);
-        let (to, rt) = ranks(pt);
+        let (so, rs, unit_s) = ranks(ps);
+        let (to, rt, unit_t) = ranks(pt);
         let near = |site: &Vec<u32>, rank: &Vec<Vec<usize>>, i: usize, j: usize| {
             let (a, b) = (site[i] as usize, site[j] as usize);
             a == b || rank[a][b] < p.k
@@ -576,11 +599,11 @@ mod tests {
                 let ds = dist2(&ps[i], &ps[j]);
                 let dt = dist2(&pt[i], &pt[j]);
                 if c {
-                    comp[i].push((ds + dt, j as u32));
+                    comp[i].push((ds * unit_s + dt * unit_t, j as u32));
                 } else if cs && far(&to, &rt, i, j) {
-                    inc_sited[i].entry((false, so[j])).or_default().push((ds, j as u32));
+                    inc_sited[i].entry((false, so[j])).or_default().push((ds * unit_s, j as u32));
                 } else if ct && far(&so, &rs, i, j) {
-                    inc_sited[i].entry((true, to[j])).or_default().push((dt, j as u32));
+                    inc_sited[i].entry((true, to[j])).or_default().push((dt * unit_t, j as u32));
                 }
             }
         }

@@ -177,7 +177,7 @@ fn py_rmbp<'py>(
     consensus_distance: Option<f64>,
     far_sample_rank: usize,
     far_exact_below: usize,
-) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64)> {
+) -> PyResult<RmbpOutput<'py>> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
@@ -203,7 +203,14 @@ fn py_rmbp<'py>(
         far_exact_below,
     };
     let result = call_engine(py, move || rmbp::rmbp(&source, &target, prior.as_deref(), &config))?;
-    Ok((
+    Ok(rmbp_output(py, result))
+}
+
+/// The tuple both RMBP bindings return.
+type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
+
+fn rmbp_output(py: Python<'_>, result: rmbp::RmbpResult) -> RmbpOutput<'_> {
+    (
         result.belief.into_pyarray(py),
         result.inliers.into_pyarray(py),
         result.iterations,
@@ -211,7 +218,7 @@ fn py_rmbp<'py>(
         result.num_compatible,
         result.num_incompatible,
         result.lambda,
-    ))
+    )
 }
 
 /// The authors' RMBP ([`crate::authors`]). Returns the same tuple as `rmbp`.
@@ -229,21 +236,13 @@ fn py_rmbp_authors<'py>(
     max_incompatible: usize,
     max_iterations: usize,
     belief_threshold: f64,
-) -> PyResult<(Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64)> {
+) -> PyResult<RmbpOutput<'py>> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
     let config = AuthorsConfig { k, l, max_compatible, max_incompatible, iterations: max_iterations, belief_threshold };
     let result = call_engine(py, move || authors::authors_rmbp(&source, &target, prior.as_deref(), &config))?;
-    Ok((
-        result.belief.into_pyarray(py),
-        result.inliers.into_pyarray(py),
-        result.iterations,
-        result.converged,
-        result.num_compatible,
-        result.num_incompatible,
-        result.lambda,
-    ))
+    Ok(rmbp_output(py, result))
 }
 
 /// RANSAC for `T_target_source`. Returns `(T_target_source (4, 4), inliers, iterations, fitness,

@@ -152,7 +152,8 @@ pub struct RmbpResult {
 ///
 /// With `cascade`, while more than `cascade_min_matches` matches remain, a *halving* round (with
 /// `cascade_k` and `cascade_max_incompatible`) keeps the `max(ceil(n / 2), cascade_min_matches)`
-/// matches of highest belief (ties: lower input index first) and the next round rebuilds the
+/// matches of highest belief (a group of equal beliefs at the cut is kept or dropped whole, so the
+/// choice does not depend on the input order) and the next round rebuilds the
 /// graph on them alone, so the outliers thin out and the inliers' neighbourhoods fill with
 /// inliers. If more matches than that are above the threshold (many inliers), the cascade stops
 /// halving. The *deciding* round (the usual k and caps) keeps `belief >= belief_threshold`;
@@ -258,7 +259,7 @@ pub fn rmbp(
                 lambda,
             });
         }
-        // Upper half (at least cascade_min_matches) by belief, ties by input index. When more
+        // Upper half (at least cascade_min_matches) by belief. When more
         // than that are above the threshold (many inliers), halving would cut true matches: the
         // cascade stops and the next round on the same matches decides.
         let above = out.belief.iter().filter(|&&b| b >= thr).count();
@@ -266,9 +267,22 @@ pub fn rmbp(
             deciding = true;
             continue;
         }
-        let keep = m.div_ceil(2).max(config.cascade_min_matches);
+        let target = m.div_ceil(2).max(config.cascade_min_matches);
         let mut order: Vec<usize> = (0..m).collect();
         order.sort_by(|&a, &b| out.belief[b].total_cmp(&out.belief[a]).then(a.cmp(&b)));
+        // The cut never splits a group of equal beliefs (e.g. matches without edges, all at their
+        // prior): the whole group stays, or, when keeping it would keep every match, goes. So the
+        // kept set depends on the beliefs alone, never on the input order, and a permutation of
+        // the matches permutes the result.
+        let cut = out.belief[order[target - 1]];
+        let with_ties = order.iter().take_while(|&&pos| out.belief[pos] >= cut).count();
+        let without_ties = order.iter().take_while(|&&pos| out.belief[pos] > cut).count();
+        let keep = if with_ties < m || without_ties < 2 { with_ties } else { without_ties };
+        if keep >= m {
+            // Nothing can be cut without splitting a tie: the next round decides on all of them.
+            deciding = true;
+            continue;
+        }
         for &pos in &order[keep..] {
             belief[active[pos] as usize] = out.belief[pos].min(below);
         }

@@ -114,13 +114,16 @@ class Estimate:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _ours(filter_method: str = "rmbp", solver: str = "ransac", strict: bool = False) -> Callable[[PreparedPair], Estimate]:
+def _ours(filter_method: str = "rmbp", solver: str = "ransac", strict: bool = False, rigid_factor: float | None | str = "default") -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import STRICT_MIN_MARGIN, FilterConfig, RegistrationConfig, SolveConfig, register
 
+        filter_config = FilterConfig(method=filter_method)  # type: ignore[arg-type]
+        if rigid_factor != "default":
+            filter_config = dataclasses.replace(filter_config, rigid_distance_factor=rigid_factor)
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
-            filter=FilterConfig(method=filter_method),  # type: ignore[arg-type]
+            filter=filter_config,
             solve=SolveConfig(method=solver, min_margin=STRICT_MIN_MARGIN if strict else None),  # type: ignore[arg-type]
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
@@ -202,6 +205,8 @@ def _kiss_matcher(pair: PreparedPair) -> Estimate:
 REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | None]] = {
     "ours": (_ours(), None),
     "ours-strict": (_ours(strict=True), None),
+    "ours-relative": (_ours(rigid_factor=None), None),
+    "ours-absolute": (_ours(rigid_factor=1.5), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),
     "ours-none": (_ours(filter_method="none"), None),
     "ours-fgr": (_ours(solver="fgr"), "open3d"),

@@ -361,9 +361,15 @@ PROVENANCE = """## What the defaults were tuned on
 - `RMBPConfig` (cascade, k, caps, threshold 0.52, refine rounds): the stress protocol on the 3DMatch demo pair
   (`3dmatch-demo-pair`, not in this harness's default data); `rigid_tolerance = 0.2` also looked at the stress
   protocol on the `3dmatch-redkitchen` 4->0 pair, so that pair's correspondence and outlier rows are not held out.
+- `RMBPConfig.rigid_distance` and `consensus_distance` (the `rmbp` rows of the correspondence and outlier suites:
+  0.75 x and 1 x the suite's 0.1 m): chosen on the stress generator with 2 cm of added noise (demo pair). The
+  pipeline keeps the relative test and no consensus step (`FilterConfig`), chosen on 90 pairs of six generated
+  rooms (`benches/tune_verdict.py`).
 - `SolveConfig` (consensus `nearest`, `unkept_weight = 0.02`, `verify = "fitness"`, 32 hypotheses): chosen while
   looking at the 17 pairs above 30% overlap of `7scenes-redkitchen` frames 600-999 (issue 3), which are this
   harness's 3DMatch-split pairs of that sequence. Those rows measure the pipeline on data it was tuned on.
+  The margin test (`ours-strict`: `min_margin = 0.3`, `rival_support_ratio = 0.85`) was chosen on the generated
+  rooms only.
 - Held out from every choice: the 9 pairs of 10-30% overlap of `7scenes-redkitchen` 600-999 (the 3DLoMatch split)
   and the structured-outlier sets.
 - `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.

@@ -1,0 +1,56 @@
+"""The tuning data of the solve stage's verdict and the pipeline's rigidity test: six generated
+rooms (`rmbp_rs.synthetic`, seeds 1-3, orbit and line camera paths, 300 frames each, cut into
+50-frame fragments), none of them the harness's evaluation data, registered by the harness.
+
+    .venv/bin/python benches/tune_verdict.py [--work DIR] [--methods ours,ours-strict,...]
+
+Renders the sequences into DIR (default /tmp/rmbp-tune; about 2.5 min once), runs
+`rmbp bench registration` on them with the given methods into DIR/results and prints, per method,
+registration recall and verdict precision (right / converged), then each pair's margin and rival
+support for `ours` (the figures `SolveConfig.min_margin` and `rival_support_ratio` were chosen
+from).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _machine import describe  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--work", default="/tmp/rmbp-tune")
+    parser.add_argument("--methods", default="ours,ours-strict,ours-relative,ours-absolute,open3d-ransac-100k")
+    args = parser.parse_args()
+    print(describe(("numpy", "rmbp_rs", "open3d-cpu")))
+    from rmbp_rs.synthetic import render_sequence
+
+    work = Path(args.work)
+    data = []
+    for seed in (1, 2, 3):
+        for path in ("orbit", "line"):
+            folder = work / f"{path}-{seed}"
+            if not (folder / "frame-000299.pose.txt").is_file():
+                render_sequence(folder, num_frames=300, seed=seed, path=path)
+            data += ["--data", f"{folder}:0:300"]
+    out = work / "results"
+    subprocess.run([sys.executable, "-m", "rmbp_rs", "bench", "registration", *data, "--methods", args.methods, "--out", str(out), "--quiet"], check=True)
+    rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
+    print("inputs: 6 generated rooms x 15 fragment pairs with overlap above 10%")
+    for method in args.methods.split(","):
+        mine = [r for r in rows if r["method"] == method and not r["error"]]
+        converged = [r for r in mine if r["converged"]]
+        print(f"{method:22s} recall {sum(r['success'] for r in mine)}/{len(mine)}  right/converged {sum(r['success'] for r in converged)}/{len(converged)}")
+    print("ours, pairs with a rival of another basin (margin < 1): success, margin, support, rival support")
+    for r in sorted((r for r in rows if r["method"] == "ours" and r.get("margin") is not None and r["margin"] < 1), key=lambda r: r["margin"]):
+        print(f"  {int(r['success'])} {r['margin']:.3f} {r['num_inliers']} {r['runner_up_support']}")
+
+
+if __name__ == "__main__":
+    main()

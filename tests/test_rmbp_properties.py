@@ -1,0 +1,104 @@
+"""Property tests (hypothesis) of RMBP's beliefs: invariant to a rigid motion of either cloud, to a
+permutation of the matches and to swapping the clouds; in scale-free mode also to a uniform scale.
+
+Permutation and swap run with exact far ranks (`far_exact_below` above N). The default estimates
+the far radius from a subsample chosen by match index (so that a rigid motion cannot change it), so
+a permutation changes which points are sampled and moves beliefs (by up to ~0.3, measured for
+issue 10); `test_default_far_estimate_is_not_permutation_invariant` keeps that limitation visible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import rmbp_rs
+from rmbp_rs import RMBPConfig
+from rmbp_rs.demo import rotation_about
+from rmbp_rs.stress import transform_points
+
+EXACT = dict(far_exact_below=10_000)
+SETTINGS = settings(max_examples=12, deadline=None)
+
+
+def _matches(seed: int, count: int = 400, inlier_ratio: float = 0.25):
+    rng = np.random.default_rng(seed)
+    T = np.eye(4)
+    T[:3, :3] = rotation_about(rng.normal(size=3), rng.uniform(10, 80))
+    T[:3, 3] = rng.uniform(-1, 1, 3)
+    p = rng.uniform(0, 2, size=(count, 3))
+    q = transform_points(T, p) + rng.normal(0, 0.005, size=(count, 3))
+    outliers = rng.random(count) > inlier_ratio
+    q[outliers] = rng.uniform(q.min(0), q.max(0), size=(int(outliers.sum()), 3))
+    return p, q
+
+
+def _motion(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed + 1000)
+    T = np.eye(4)
+    T[:3, :3] = rotation_about(rng.normal(size=3), rng.uniform(0, 180))
+    T[:3, 3] = rng.uniform(-5, 5, 3)
+    return T
+
+
+CONFIGS = {
+    "absolute": RMBPConfig(rigid_distance=0.03, **EXACT),
+    "relative": RMBPConfig(**EXACT),
+    "scale-free": RMBPConfig(rigid_tolerance=None, **EXACT),
+    "default far estimate": RMBPConfig(rigid_distance=0.03),
+}
+EXACT_ONLY = sorted(name for name in CONFIGS if name != "default far estimate")
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(sorted(CONFIGS)), side=st.sampled_from(["source", "target"]))
+def test_beliefs_invariant_to_a_rigid_motion_of_either_cloud(seed, which, side):
+    p, q = _matches(seed)
+    config = CONFIGS[which]
+    T = _motion(seed)
+    moved = (transform_points(T, p), q) if side == "source" else (p, transform_points(T, q))
+    a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(*moved, config=config)
+    # Rounding of the moved coordinates can only flip exact distance ties, which random points
+    # do not have; beliefs agree to rounding.
+    np.testing.assert_allclose(a.belief, b.belief, atol=1e-6)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(EXACT_ONLY))
+def test_beliefs_invariant_to_a_permutation_of_the_matches(seed, which):
+    p, q = _matches(seed)
+    config = CONFIGS[which]
+    order = np.random.default_rng(seed).permutation(len(p))
+    a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(p[order], q[order], config=config)
+    np.testing.assert_allclose(a.belief[order], b.belief, atol=1e-9)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(EXACT_ONLY))
+def test_beliefs_invariant_to_swapping_the_clouds(seed, which):
+    p, q = _matches(seed)
+    config = CONFIGS[which]
+    a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(q, p, config=config)
+    np.testing.assert_allclose(a.belief, b.belief, atol=1e-9)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 100.0))
+def test_scale_free_beliefs_invariant_to_a_uniform_scale(seed, scale):
+    p, q = _matches(seed)
+    config = CONFIGS["scale-free"]
+    a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(p, q * scale, config=config)
+    np.testing.assert_allclose(a.belief, b.belief, atol=1e-6)
+
+
+def test_default_far_estimate_is_not_permutation_invariant():
+    """The known limitation (see the module doc): if this starts failing, the default became
+    permutation-invariant, and the property tests above should cover it."""
+    moved = []
+    for seed in range(5):
+        p, q = _matches(seed)
+        order = np.random.default_rng(seed).permutation(len(p))
+        a, b = rmbp_rs.rmbp(p, q, config=CONFIGS["default far estimate"]), rmbp_rs.rmbp(p[order], q[order], config=CONFIGS["default far estimate"])
+        moved.append(np.abs(a.belief[order] - b.belief).max())
+    assert max(moved) > 1e-6, moved
