@@ -138,7 +138,10 @@ def quick_run(tmp_path_factory):
     """`rmbp bench all --quick` on the 3DMatch redkitchen pair (one real pair)."""
     data = require_data("3dmatch-redkitchen")
     out = tmp_path_factory.mktemp("bench")
-    status = main(["bench", "all", "--data", str(data), "--quick", "--out", str(out), "--workers", "2", "--quiet"])
+    status = main(
+        ["bench", "all", "--data", str(data), "--quick", "--out", str(out), "--workers", "2", "--quiet",
+         "--write-match-files", str(out / "match-files")]
+    )
     assert status == 0
     return out
 
@@ -159,6 +162,16 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
     # 150 true matches (or all the pair has) at each ratio: the input ratio is the one asked for.
     for r in outliers:
         assert abs(r["input_inlier_ratio"] - r["ratio"]) < 0.01, r
+    # Every outlier set was written in the authors' match-file format, with its labels and truth.
+    from rmbp_rs.io import read_match_file
+
+    files = sorted((quick_run / "match-files").glob("*_1-*.txt"))
+    sets = [f for f in files if not f.name.endswith((".labels.txt", ".gt.txt"))]
+    assert len(sets) == 4  # 2 kinds x 2 ratios of the one pair
+    for path in sets:
+        written = read_match_file(path)
+        labels = np.loadtxt(path.with_name(path.name.replace(".txt", ".labels.txt")))
+        assert len(written.values) == len(labels) and abs(labels.mean() - (0.25 if "1-4" in path.name else 1 / 64)) < 0.01
     speed = [r for r in rows if r["suite"] == "speed"]
     assert all(r["error"] is None and r["reference_seconds"] > 0 for r in speed), speed
     report = (quick_run / "report.md").read_text()

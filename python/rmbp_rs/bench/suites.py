@@ -272,14 +272,16 @@ def _outliers(task: dict[str, Any], row: dict[str, Any]) -> None:
     p, q, is_true, T_truth = outlier_set(spec["path"], spec["ratio"], spec["kind"], spec.get("seed", 0))
     row.update(num_input=len(p), input_inlier_ratio=float(is_true.mean()), ratio=spec["ratio"], kind=spec["kind"], pair=spec["pair"])
     if spec.get("match_files"):
-        from rmbp_rs.io import write_match_file
+        from rmbp_rs.io import write_atomically, write_match_file
 
+        # Every method of the suite sees the same set and writes the same files (atomically, so
+        # parallel workers cannot leave half a file).
         folder = Path(spec["match_files"])
         folder.mkdir(parents=True, exist_ok=True)
         stem = f"{spec['pair'].replace('/', '_').replace('>', '')}_{spec['kind']}_1-{int(round(1 / spec['ratio']))}"
         write_match_file(folder / f"{stem}.txt", p, q, np.full(len(p), 0.5))
-        (folder / f"{stem}.labels.txt").write_text("".join("1\n" if t else "0\n" for t in is_true))
-        (folder / f"{stem}.gt.txt").write_text("\n".join(" ".join(f"{v!r}" for v in r) for r in T_truth.tolist()) + "\n")
+        write_atomically(folder / f"{stem}.labels.txt", "".join("1\n" if t else "0\n" for t in is_true))
+        write_atomically(folder / f"{stem}.gt.txt", "\n".join(" ".join(f"{v!r}" for v in r) for r in T_truth.tolist()) + "\n")
     distance = float(spec.get("distance", LABEL_DISTANCE))
     run, _ = CORRESPONDENCE_METHODS[task["method"]]
     outcome = run(p, q, distance, None)
