@@ -336,8 +336,8 @@ class SolveConfig:
             90 pairs of six generated rooms (`rmbp_rs.synthetic`, 300 frames each, none of the
             harness's data), from the margins and rival supports measured there: verdict
             precision 79/90 -> 79/85, no right pose given up (benches/RESULTS.md).
-            It is not the default because on the harness's 7-Scenes pairs it also turned one
-            right pose of 17 above 30% overlap into a failure (a rival with 0.94 x the support and
+            It is not the default because on the harness's pairs it also turned one
+            right pose of 18 above 30% overlap into a failure (a rival with 0.94 x the support and
             a margin of 0.08): the gain in verdict precision there is in `benches/REPORT.md`
             (method `ours-strict`).
         rival_support_ratio: a hypothesis of another basin competes (is a runner-up) only when
