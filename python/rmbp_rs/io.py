@@ -17,7 +17,19 @@ from numpy.typing import NDArray
 
 from rmbp_rs._core import InvalidInputError
 
-__all__ = ["MatchFile", "publish_mode", "read_match_file", "write_match_file", "write_atomically"]
+__all__ = ["MatchFile", "publish_mode", "read_match_file", "read_text", "write_match_file", "write_atomically"]
+
+
+def read_text(path: str | os.PathLike[str], what: str) -> str:
+    """The UTF-8 text of `path`; a missing or unreadable file is an `InvalidInputError` naming
+    `what` (the argument) and the path."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InvalidInputError(f"{what}: no such file {str(path)!r}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InvalidInputError(f"{what}: cannot read {str(path)!r} ({exc})") from None
 
 
 def publish_mode(path: str | os.PathLike[str]) -> None:
@@ -40,12 +52,7 @@ class MatchFile:
 def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
     """Reads a match file; the header's N must equal the number of match lines."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InvalidInputError(f"match_file: no such file {str(path)!r}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"match_file: cannot read {str(path)!r} ({exc})") from None
+    text = read_text(path, "match_file")
     lines = [line for line in text.splitlines() if line.strip()]
     if not lines:
         raise InvalidInputError(f"match_file: {str(path)!r} is empty, expected a first line N")

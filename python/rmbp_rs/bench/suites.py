@@ -133,13 +133,10 @@ def read_correspondence_file(corr: str | os.PathLike[str], gt: str | os.PathLike
     `i j n` header)."""
     from rmbp_rs._core import InvalidInputError
 
+    from rmbp_rs.io import read_text
+
     def numbers(path: Path, what: str) -> list[list[float]]:
-        try:
-            text = path.read_text(encoding="utf-8")
-        except FileNotFoundError:
-            raise InvalidInputError(f"{what}: no such file {str(path)!r}") from None
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InvalidInputError(f"{what}: cannot read {str(path)!r} ({exc})") from None
+        text = read_text(path, what)
         rows = []
         for number, line in enumerate(text.splitlines(), start=1):
             if not line.strip() or line.lstrip().startswith("#"):
