@@ -212,3 +212,12 @@ def test_ray_backend_equals_the_pool(tmp_path):
 
     pool, ray = comparable(tmp_path / "pool"), comparable(tmp_path / "ray")
     assert len(pool) == 4 and pool == ray
+
+
+def test_bench_refuses_a_malformed_correspondence_file_up_front(tmp_path, capsys):
+    (tmp_path / "gt.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    (tmp_path / "empty.txt").write_text("")
+    status = main(["bench", "correspondences", "--corr", str(tmp_path / "empty.txt"), "--gt", str(tmp_path / "gt.txt"), "--out", str(tmp_path / "o")])
+    assert status == 2
+    assert "holds 0 correspondences" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "results.jsonl").exists()

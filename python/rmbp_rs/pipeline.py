@@ -243,9 +243,9 @@ class FilterConfig:
             itself. `None` (default): `rmbp`'s own test (relative `rigid_tolerance` 0.2). As a
             filter the absolute test is better: at 1.5 voxels (the solver's inlier distance), on
             the stress generator (3DMatch demo pair, 150 true matches with 2 cm of noise per axis,
-            ratios 1/4-1/256, 3 seeds) inlier recall rose from 0.81/0.87/0.82/0.74/0.58 (relative
-            0.2) to 0.96/0.99/0.95/0.92/0.85 at IP >= 0.95 (1 and 2 voxels: 0.92-0.83 and
-            0.97-0.82). But the pipeline registered fewer pairs with it: 77 against 79 of the 90
+            ratios 1/4-1/256, 3 seeds; `benches/tune_rigidity.py`) inlier recall rose from
+            0.82/0.91/0.87/0.75/0.62 (relative 0.2) to 0.96/0.98/0.95/0.92/0.84 at IP >= 0.97
+            (1 and 2 voxels: 0.94-0.82 and 0.98-0.81). But the pipeline registered fewer pairs with it: 77 against 79 of the 90
             generated-room pairs it was tuned on, and on the decoy scene of
             `tests/test_pipeline.py` it kept 7 decoy matches (2 with the relative test), so the
             solve never proposed the true pose (benches/RESULTS.md).
@@ -254,7 +254,7 @@ class FilterConfig:
             of the rigid pose best supported by samples drawn from RMBP's kept matches. `None`:
             RMBP's threshold decides (default). At 1.5 voxels the filter's inlier recall on the
             same stress generator rose to 1.00 at every ratio 1/4-1/512 (IP >= 0.95 down to
-            1/256, 0.89 at 1/512), but the pipeline does not need it: on the 90 generated-room
+            1/256, 0.90 at 1/512), but the pipeline does not need it: on the 90 generated-room
             pairs the verdict was tuned on, recall went from 78 to 79 of 90 and verdict precision
             fell from 77/81 to 77/84, since a consensus-only kept set leaves RANSAC one basin to
             propose and the margin test nothing to compare.

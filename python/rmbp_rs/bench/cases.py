@@ -16,7 +16,7 @@ import itertools
 import json
 import os
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -313,22 +313,14 @@ def prepare_pair(pair: PairSpec, out_dir: Path, *, voxel_size: float, cache_dir:
 
 
 def load_prepared(path: str | os.PathLike[str]) -> PreparedPair:
+    """The pair written by `prepare_pair` (one array per `PreparedPair` field)."""
     with np.load(path, allow_pickle=False) as data:
         spec_fields = json.loads(str(data["spec"]))
         spec_fields["T_target_source"] = tuple(tuple(row) for row in spec_fields["T_target_source"])
+        arrays = {f.name: data[f.name] for f in fields(PreparedPair) if f.name not in ("spec", "voxel_size", "feature_seconds")}
         return PreparedPair(
             spec=PairSpec(**spec_fields),
             voxel_size=float(data["voxel_size"]),
-            down_source=data["down_source"],
-            down_target=data["down_target"],
-            keypoints_source=data["keypoints_source"],
-            keypoints_target=data["keypoints_target"],
-            desc_source=data["desc_source"],
-            desc_target=data["desc_target"],
-            mutual=data["mutual"],
-            nearest=data["nearest"],
-            is_true=data["is_true"],
-            ratio_pass=data["ratio_pass"],
-            gt_source=data["gt_source"],
             feature_seconds=float(data["feature_seconds"]),
+            **arrays,
         )

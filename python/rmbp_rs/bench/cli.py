@@ -104,6 +104,10 @@ def run_bench(args: argparse.Namespace) -> int:
         for path in paths:
             if not Path(path).is_file():
                 raise InvalidInputError(f"{flag}: no such file {path!r}")
+    from rmbp_rs.bench.suites import read_correspondence_file
+
+    for corr, gt in zip(args.corr, args.gt):
+        read_correspondence_file(corr, gt)  # a malformed file is a clear error now, not a row per method
     if not (args.voxel_size > 0):
         raise InvalidInputError(f"--voxel-size: expected a positive number, got {args.voxel_size!r}")
     suites = list(SUITES) if args.suite == "all" else [args.suite]

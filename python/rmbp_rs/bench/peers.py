@@ -359,10 +359,6 @@ def _sc2(p: NDArray[np.float64], q: NDArray[np.float64], distance: float) -> tup
     return found.T_target_source, found.inliers, int(found.inliers.sum()) > MIN_INLIERS
 
 
-def _engine_ransac_alone(p: NDArray[np.float64], q: NDArray[np.float64], distance: float) -> tuple[NDArray[np.float64], NDArray[np.bool_], bool]:
-    return _engine_ransac(p, q, distance)
-
-
 # name -> (runner(points_source, points_target, distance, ratio_pass) -> Filtered, package or None)
 CORRESPONDENCE_METHODS: dict[str, tuple[Callable[..., Filtered], str | None]] = {
     # RMBP with units, as a user filtering correspondences would run it (`rmbp filter
@@ -379,7 +375,7 @@ CORRESPONDENCE_METHODS: dict[str, tuple[Callable[..., Filtered], str | None]] = 
     "rmbp-scale-free": (_filter_then_ransac(_rmbp_select(RMBPConfig(rigid_tolerance=None))), None),
     "mutual": (_filter_then_ransac(_keep_all), None),
     "ratio": (_filter_then_ransac(_ratio_only), None),
-    "engine-ransac": (_solver_keeps(_engine_ransac_alone), None),
+    "engine-ransac": (_solver_keeps(_engine_ransac), None),
     "open3d-ransac-1m": (_solver_keeps(_open3d_correspondence_ransac), "open3d"),
     "open3d-fgr": (_solver_keeps(_open3d_fgr_correspondences), "open3d"),
     "kiss-matcher": (_solver_keeps(_kiss_matcher_solve), "kiss_matcher"),
