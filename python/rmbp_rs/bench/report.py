@@ -355,7 +355,7 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
 
 
 # Which data each default was chosen on, so that a reader can tell a tuned-on figure from a
-# held-out one (keep in step with config.py / pipeline.py when a default changes).
+# held-out one (keep in step with config.py / pipeline/config.py when a default changes).
 PROVENANCE = """## What the defaults were tuned on
 
 - `RMBPConfig` (cascade, k, caps, threshold 0.52, refine rounds): the stress protocol on the 3DMatch demo pair

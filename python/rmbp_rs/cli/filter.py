@@ -1,0 +1,117 @@
+"""`rmbp filter MATCH_FILE`: RMBP on a match file.
+
+It reads the authors' match-file format (first line N, then `x1 y1 z1 x2 y2 z2 prior`), runs RMBP
+and writes the kept matches in the same format with the belief as last column, as the authors'
+program does, so their users can switch with no conversion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rmbp_rs._core import InvalidInputError
+from rmbp_rs._engine import rmbp
+from rmbp_rs.config import RMBPConfig
+from rmbp_rs.io import format_match_file, read_match_file, write_match_file
+
+__all__ = ["add_filter_command"]
+
+
+def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Adds `rmbp filter ...` to an argparse sub-parser collection."""
+    filt: argparse.ArgumentParser = subparsers.add_parser("filter", help="filter a match file with RMBP")
+    filt.add_argument("match_file", type=Path, help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
+    filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
+    filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
+    filt.add_argument(
+        "--rigid-tolerance",
+        type=float,
+        default=None,
+        metavar="DIST",
+        help="two matches are compatible only when their point distances in the two clouds differ by at most DIST "
+        "(the file's unit; RMBPConfig.rigid_distance). Default: the engine's relative test (20%%)",
+    )
+    filt.add_argument(
+        "--consensus",
+        type=float,
+        default=None,
+        metavar="DIST",
+        help="keep the matches within DIST of the rigid pose RANSAC finds from RMBP's kept matches (RMBPConfig.consensus_distance)",
+    )
+    filt.add_argument("--scale-free", action="store_true", help="no rigidity test at all: ranks only, as the paper (any scale)")
+    filt.add_argument(
+        "--preset",
+        choices=("rmbp_rs", "authors"),
+        default="rmbp_rs",
+        help="'authors': the authors' published algorithm (RMBPConfig.authors(): one round, threshold 0.45, 20 sweeps)",
+    )
+    filt.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    filt.set_defaults(handler=_filter)
+    return filt
+
+
+def _filter(args: argparse.Namespace) -> int:
+    config = RMBPConfig.authors() if args.preset == "authors" else RMBPConfig()
+    if args.preset == "authors" and (args.rigid_tolerance is not None or args.scale_free):
+        raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free")
+    if args.belief_threshold is not None:
+        config = replace(config, belief_threshold=args.belief_threshold)
+    if args.scale_free and args.rigid_tolerance is not None:
+        raise InvalidInputError("--scale-free: contradicts --rigid-tolerance (scale-free means no rigidity test)")
+    if args.rigid_tolerance is not None:
+        config = replace(config, rigid_distance=args.rigid_tolerance)
+    if args.scale_free:
+        config = replace(config, rigid_tolerance=None, rigid_distance=None)
+    if args.consensus is not None:
+        if args.preset == "authors":
+            raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
+        config = replace(config, consensus_distance=args.consensus)
+    matches = read_match_file(args.match_file)
+    start = time.perf_counter()
+    result = rmbp(matches.points_source, matches.points_target, matches.values, config=config)
+    seconds = time.perf_counter() - start
+    kept = result.inliers
+    if args.output == "-":
+        sys.stdout.write(format_match_file(matches.points_source[kept], matches.points_target[kept], result.belief[kept]))
+        output = "-"
+    else:
+        output = args.output if args.output is not None else f"{args.match_file}.rmbp.txt"
+        write_match_file(
+            output,
+            matches.points_source[kept],
+            matches.points_target[kept],
+            result.belief[kept],
+            protect=(args.match_file,),
+        )
+    summary = {
+        "match_file": str(args.match_file),
+        "output": str(output),
+        "num_matches": int(len(kept)),
+        "num_kept": int(np.count_nonzero(kept)),
+        "num_compatible": result.num_compatible,
+        "num_incompatible": result.num_incompatible,
+        "iterations": result.iterations,
+        "converged": result.converged,
+        "lambda": result.lambda_,
+        "belief_threshold": config.belief_threshold,
+        "rigid_tolerance": config.rigid_tolerance,
+        "rigid_distance": config.rigid_distance,
+        "consensus_distance": config.consensus_distance,
+        "seconds": seconds,
+    }
+    if args.json:
+        if output == "-":
+            print(json.dumps(summary), file=sys.stderr)
+        else:
+            print(json.dumps(summary, indent=2))
+    elif output != "-":
+        print(f"kept {summary['num_kept']} of {summary['num_matches']} matches -> {output}")
+    return 0

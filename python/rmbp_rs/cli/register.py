@@ -1,0 +1,176 @@
+"""`rmbp register SOURCE TARGET ...`: parses the arguments, runs `rmbp_rs.pipeline.register` and
+prints or writes the result."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rmbp_rs._core import InvalidInputError
+from rmbp_rs.formats import format_belief_match_file
+from rmbp_rs.io import write_atomically
+from rmbp_rs.pipeline.clouds import load_cloud
+from rmbp_rs.pipeline.config import (
+    DescriptorConfig,
+    DownsampleConfig,
+    FilterConfig,
+    KeypointConfig,
+    RefineConfig,
+    RegistrationConfig,
+    SolveConfig,
+)
+from rmbp_rs.pipeline.registration import register
+from rmbp_rs.pipeline.results import inlier_mask
+
+__all__ = ["add_register_command", "run_register"]
+
+
+def _frames(text: str) -> tuple[int, int]:
+    try:
+        first, last = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected frames as A:B (integers), got {text!r}") from None
+    if first < 0 or last <= first:
+        raise argparse.ArgumentTypeError(f"expected 0 <= A < B, got {text!r}")
+    return first, last
+
+
+def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Adds `rmbp register SOURCE TARGET ...` to an argparse sub-parser collection."""
+    parser: argparse.ArgumentParser = subparsers.add_parser(
+        "register",
+        help="register SOURCE into TARGET's frame (FPFH + RMBP + RANSAC by default)",
+        description="Registers SOURCE into TARGET's frame and prints T_target_source. Exit status: "
+        "0 registered, 1 the evidence was too weak (converged=false), 2 bad input.",
+    )
+    defaults = RegistrationConfig()
+    parser.add_argument("source", help="point cloud (.ply/.pcd/.xyz/.pts) or an RGB-D sequence folder (with --source-frames)")
+    parser.add_argument("target", help="point cloud (.ply/.pcd/.xyz/.pts) or an RGB-D sequence folder (with --target-frames)")
+    parser.add_argument("--descriptor", default=defaults.descriptors.kind, help="descriptor kind (default fpfh)")
+    parser.add_argument("--voxel-size", type=float, default=defaults.downsample.voxel_size, help="voxel size in the clouds' unit (default 0.05)")
+    parser.add_argument("--keypoints", choices=("voxel", "iss"), default=defaults.keypoints.method, help="keypoint detector (default voxel)")
+    parser.add_argument("--max-keypoints", type=int, default=defaults.keypoints.max_count, help="keypoints per cloud (default 5000)")
+    parser.add_argument("--filter", choices=("rmbp", "mutual", "none"), default=defaults.filter.method, help="match filter (default rmbp)")
+    parser.add_argument("--solver", choices=("ransac", "fgr"), default=defaults.solve.method, help="transform solver (default ransac)")
+    parser.add_argument("--icp", action="store_true", help="refine with point-to-plane ICP")
+    parser.add_argument("--source-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a SOURCE sequence folder (B exclusive; fused by rmbp_rs.fragments.build_fragment)")
+    parser.add_argument("--target-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a TARGET sequence folder (B exclusive)")
+    parser.add_argument("--frames", type=_frames, nargs="+", default=None, metavar="A:B", help="frame ranges for sequence folders: one for both, or one for SOURCE then one for TARGET")
+    parser.add_argument("--json", default=None, metavar="OUT.json", help="write the result (transform, counts, timings, parameters); '-' for stdout")
+    parser.add_argument("--matches", default=None, metavar="OUT.txt", help="write the putative matches: N, then `x1 y1 z1 x2 y2 z2 prior belief`")
+    parser.add_argument("--png", default=None, metavar="OUT.png", help="write a picture of the alignment and the matches")
+    parser.add_argument("--ply", default=None, metavar="OUT.ply", help="write both clouds aligned, in two colours")
+    parser.add_argument("--quiet", action="store_true", help="print nothing on success")
+    parser.set_defaults(handler=run_register)
+    return parser
+
+
+def _cli_input(spec: str, frames: tuple[int, int] | None, name: str) -> Any:
+    path = Path(spec)
+    if path.is_dir():
+        if frames is None:
+            raise InvalidInputError(f"{name}: {spec!r} is a sequence folder; give its frames with --{name}-frames A:B")
+        # Imported here: fragment building pulls in RGB-D fusion, which plain registration never needs.
+        from rmbp_rs.fragments import build_fragment  # type: ignore[import-not-found,unused-ignore]
+
+        return build_fragment(path, frames)
+    if frames is not None:
+        raise InvalidInputError(f"--{name}-frames: {spec!r} is not a sequence folder")
+    return path
+
+
+def run_register(args: argparse.Namespace) -> int:
+    """Runs `rmbp register`; returns 0 when registered, 1 when the evidence was too weak.
+    Bad input raises `InvalidInputError` (the caller maps it to exit status 2)."""
+    from rmbp_rs.render import render_registration_png, write_aligned_ply
+
+    config = RegistrationConfig(
+        downsample=DownsampleConfig(voxel_size=args.voxel_size),
+        keypoints=KeypointConfig(method=args.keypoints, max_count=args.max_keypoints),
+        descriptors=DescriptorConfig(kind=args.descriptor),
+        filter=FilterConfig(method=args.filter),
+        solve=SolveConfig(method=args.solver),
+        refine=RefineConfig(icp=bool(args.icp)),
+    )
+    if args.frames is not None:
+        if len(args.frames) > 2:
+            raise InvalidInputError(f"--frames: expected one or two ranges A:B, got {len(args.frames)}")
+        # --frames only applies to the inputs that are sequence folders.
+        if Path(args.source).is_dir():
+            args.source_frames = args.source_frames or args.frames[0]
+        if Path(args.target).is_dir():
+            args.target_frames = args.target_frames or args.frames[-1]
+    source = _cli_input(args.source, args.source_frames, "source")
+    target = _cli_input(args.target, args.target_frames, "target")
+    inputs = tuple(Path(p) for p in (args.source, args.target) if Path(p).is_file())
+    outputs = [p for p in (args.json, args.matches, args.png, args.ply) if p not in (None, "-")]
+    for output in outputs:
+        for guarded in inputs:
+            if Path(output).exists() and os.path.samefile(output, guarded):
+                raise InvalidInputError(f"output: {output!r} is an input file; refusing to overwrite it")
+
+    result = register(source, target, config=config)
+    summary = result.to_dict()
+    summary["source"], summary["target"] = str(args.source), str(args.target)
+
+    if args.json == "-":
+        print(json.dumps(summary, indent=2))
+    elif args.json is not None:
+        write_atomically(args.json, json.dumps(summary, indent=2) + "\n", protect=inputs)
+    if args.matches is not None:
+        pairs = result.putative_matches
+        # Baseline filters have no belief: their hard keep/reject decision stands in (1 or 0).
+        belief = result.belief if result.belief is not None else result.kept.astype(np.float64)
+        text = format_belief_match_file(
+            result.keypoints_source[pairs[:, 0]], result.keypoints_target[pairs[:, 1]], result.prior, belief
+        )
+        write_atomically(args.matches, text, protect=inputs)
+    if args.png is not None or args.ply is not None:
+        points_source = np.asarray(load_cloud(source, name="source").points)
+        points_target = np.asarray(load_cloud(target, name="target").points)
+        if args.png is not None:
+            title = f"{Path(args.source).name} -> {Path(args.target).name}: " + (
+                f"{result.num_kept} kept, {result.num_inliers} in the consensus, fitness {result.fitness:.2f}" if result.converged else f"FAILED ({result.reason})"
+            )
+            render_registration_png(
+                args.png,
+                points_source,
+                points_target,
+                result.T_target_source,
+                keypoints_source=result.keypoints_source,
+                keypoints_target=result.keypoints_target,
+                correspondence_set_kept=result.correspondence_set[result.inliers],
+                correspondence_set_rejected=result.putative_matches[~inlier_mask(result)],
+                title=title,
+                protect=inputs,
+            )
+        if args.ply is not None:
+            write_aligned_ply(args.ply, points_source, points_target, result.T_target_source, protect=inputs)
+
+    if not args.quiet and args.json != "-":
+        T = result.T_target_source
+        status = "registered" if result.converged else f"FAILED: {result.reason}"
+        print(f"rmbp register: {status}")
+        print(
+            f"  matches {result.num_putative} putative, {result.num_kept} kept, {int(inlier_mask(result).sum())} kept and agreeing, "
+            f"{result.num_inliers} in the consensus; "
+            f"fitness {result.fitness:.3f}, inlier_rmse {result.inlier_rmse:.4f}"
+        )
+        print("  T_target_source =")
+        for row in T:
+            print("    " + " ".join(f"{v: .6f}" for v in row))
+        print("  seconds " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
+    return 0 if result.converged else 1
+
+
+if __name__ == "__main__":  # pragma: no cover - convenience for development
+    root = argparse.ArgumentParser(prog="rmbp")
+    add_register_command(root.add_subparsers(dest="command", required=True))
+    parsed = root.parse_args()
+    sys.exit(parsed.handler(parsed))

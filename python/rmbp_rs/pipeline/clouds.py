@@ -1,0 +1,97 @@
+"""The pipeline's first stages: loading a cloud, voxel downsampling and keypoint detection."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Union
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rmbp_rs._core import InvalidInputError
+from rmbp_rs._validate import as_float_matrix
+from rmbp_rs.pipeline.config import DownsampleConfig, KeypointConfig
+
+__all__ = ["CloudLike", "POINT_CLOUD_SUFFIXES", "detect_keypoints", "downsample", "load_cloud"]
+
+
+# A point cloud as the pipeline accepts it: a file path (.ply/.pcd/.xyz/.pts), an (N, 3) array,
+# an `open3d.geometry.PointCloud`, or any object with a `.points` (N, 3) attribute (a Fragment).
+CloudLike = Union[str, "os.PathLike[str]", ArrayLike, Any]
+
+POINT_CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".pts", ".xyzn", ".xyzrgb")
+
+
+def load_cloud(cloud: CloudLike, *, name: str = "cloud") -> Any:
+    """`cloud` as an `open3d.geometry.PointCloud` with at least one finite point.
+
+    Accepts a path (`.ply`, `.pcd`, `.xyz`, `.pts`, read by `open3d.io.read_point_cloud`), an
+    (N, 3) float array, a PointCloud (used as is, never modified), or any object with a `.points`
+    (N, 3) attribute. Errors name `name` and the path or shape.
+    """
+    import open3d as o3d
+
+    if isinstance(cloud, (str, os.PathLike)):
+        path = Path(cloud)
+        if path.is_dir():
+            raise InvalidInputError(
+                f"{name}: {str(path)!r} is a directory; build a fragment from it first "
+                "(rmbp_rs.fragments.build_fragment) or pass a point-cloud file"
+            )
+        if not path.is_file():
+            raise InvalidInputError(f"{name}: no such file {str(path)!r}")
+        if path.suffix.lower() not in POINT_CLOUD_SUFFIXES:
+            raise InvalidInputError(
+                f"{name}: {str(path)!r} is not a point-cloud file (expected one of {', '.join(POINT_CLOUD_SUFFIXES)})"
+            )
+        loaded = o3d.io.read_point_cloud(path)
+        if len(loaded.points) == 0:
+            raise InvalidInputError(f"{name}: {str(path)!r} holds no points (empty or unreadable)")
+        as_float_matrix(name, np.asarray(loaded.points), dtype=np.float64, columns=3)
+        return loaded
+    if isinstance(cloud, o3d.geometry.PointCloud):
+        points = np.asarray(cloud.points)
+        if points.shape[0] == 0:
+            raise InvalidInputError(f"{name}: the PointCloud holds no points")
+        as_float_matrix(name, points, dtype=np.float64, columns=3)
+        return cloud
+    if hasattr(cloud, "points") and not isinstance(cloud, np.ndarray):
+        points = as_float_matrix(f"{name}.points", np.asarray(cloud.points), dtype=np.float64, columns=3)
+    else:
+        points = as_float_matrix(name, cloud, dtype=np.float64, columns=3)
+    # Vector3dVector needs a writeable buffer; read-only inputs (e.g. a Fragment's) are copied.
+    if not points.flags.writeable:
+        points = points.copy()
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+def downsample(cloud: Any, config: DownsampleConfig = DownsampleConfig()) -> Any:
+    """Voxel-grid downsampling: one point (the centroid) per occupied voxel; a new PointCloud."""
+    return cloud.voxel_down_sample(config.voxel_size)
+
+
+def detect_keypoints(cloud: Any, config: KeypointConfig = KeypointConfig(), *, voxel_size: float) -> NDArray[np.int64]:
+    """Keypoint rows of the downsampled `cloud`, ascending, at most `config.max_count`."""
+    import open3d as o3d
+
+    points = np.asarray(cloud.points)
+    if config.method == "voxel":
+        indices = np.arange(len(points), dtype=np.int64)
+    else:
+        detected = o3d.geometry.keypoint.compute_iss_keypoints(
+            cloud,
+            salient_radius=config.iss_salient_factor * voxel_size,
+            non_max_radius=config.iss_non_max_factor * voxel_size,
+            gamma_21=config.iss_gamma_21,
+            gamma_32=config.iss_gamma_32,
+            min_neighbors=config.iss_min_neighbors,
+        )
+        # ISS returns copies of cloud points; their rows are found back exactly by a 1-NN search.
+        tree = o3d.geometry.KDTreeFlann(cloud)
+        found = [tree.search_knn_vector_3d(p, 1)[1][0] for p in np.asarray(detected.points)]
+        indices = np.unique(np.asarray(found, dtype=np.int64))
+    if config.max_count is not None and len(indices) > config.max_count:
+        rng = np.random.default_rng(config.seed)
+        indices = np.sort(rng.choice(indices, size=config.max_count, replace=False))
+    return indices

@@ -1,0 +1,328 @@
+"""`register(source, target)`: the whole pipeline, one step after another."""
+
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from dataclasses import replace
+from typing import Any, Iterator
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from rmbp_rs._core import InvalidInputError
+from rmbp_rs._validate import as_float_matrix
+from rmbp_rs.pipeline.clouds import CloudLike, detect_keypoints, downsample, load_cloud
+from rmbp_rs.pipeline.config import RegistrationConfig
+from rmbp_rs.pipeline.descriptors import DescriptorExtractor, compute_descriptors
+from rmbp_rs.pipeline.matching import filter_matches, match
+from rmbp_rs.pipeline.refinement import _evaluate, refine
+from rmbp_rs.pipeline.results import RegistrationResult, SolveResult
+from rmbp_rs.pipeline.solver import _rows_in, _runner_up, keypoint_fitness, solve
+
+__all__ = ["register"]
+
+
+@contextmanager
+def _timed(timings: dict[str, float], stage: str) -> Iterator[None]:
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - start
+
+
+def _pair(name: str, value: Any) -> tuple[Any, Any]:
+    if not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise InvalidInputError(f"{name}: expected a pair (source, target), got {type(value).__name__}")
+    return value[0], value[1]
+
+
+def register(
+    source: CloudLike,
+    target: CloudLike,
+    *,
+    config: RegistrationConfig = RegistrationConfig(),
+    keypoints: tuple[ArrayLike, ArrayLike] | None = None,
+    descriptors: tuple[ArrayLike, ArrayLike] | None = None,
+    extractor: DescriptorExtractor | None = None,
+) -> RegistrationResult:
+    """Registers `source` into `target`'s frame: returns `T_target_source` and the evidence.
+
+    `source`, `target`: see `load_cloud`. `keypoints=(kp_source, kp_target)` ((K, 3) points in
+    each cloud's frame) replaces keypoint detection; with `descriptors=(desc_source,
+    desc_target)` ((K, D) rows matching those keypoints) the descriptor stage is skipped too, so
+    any external descriptor plugs in. `extractor` replaces the one registered for
+    `config.descriptors.kind`.
+
+    Weak evidence is a result, not an exception: fewer than `config.solve.min_inliers` inliers
+    gives `converged=False` with a `reason`. Bad input raises `InvalidInputError`.
+    """
+    if not isinstance(config, RegistrationConfig):
+        raise InvalidInputError(f"config: expected a RegistrationConfig, got {type(config).__name__}")
+    if descriptors is not None and keypoints is None:
+        raise InvalidInputError("keypoints: required with descriptors (row i of each descriptor array describes keypoint i)")
+    voxel = config.downsample.voxel_size
+    timings: dict[str, float] = {}
+    start = time.perf_counter()
+
+    with _timed(timings, "load"):
+        cloud_source = load_cloud(source, name="source")
+        cloud_target = load_cloud(target, name="target")
+
+    # 1. Downsample: the voxel grid fixes the scale of every radius below.
+    with _timed(timings, "downsample"):
+        down_source = downsample(cloud_source, config.downsample)
+        down_target = downsample(cloud_target, config.downsample)
+
+    # 2. Keypoints: rows of the downsampled clouds, or the caller's points.
+    with _timed(timings, "keypoints"):
+        if keypoints is None:
+            rows_source: Any = detect_keypoints(down_source, config.keypoints, voxel_size=voxel)
+            rows_target: Any = detect_keypoints(down_target, config.keypoints, voxel_size=voxel)
+            keypoints_source = np.asarray(down_source.points)[rows_source]
+            keypoints_target = np.asarray(down_target.points)[rows_target]
+        else:
+            given_source, given_target = _pair("keypoints", keypoints)
+            keypoints_source = as_float_matrix("keypoints_source", given_source, dtype=np.float64, columns=3)
+            keypoints_target = as_float_matrix("keypoints_target", given_target, dtype=np.float64, columns=3)
+            rows_source, rows_target = keypoints_source, keypoints_target
+
+    # 3. Descriptors, one row per keypoint.
+    with _timed(timings, "descriptors"):
+        if descriptors is None:
+            desc_source = compute_descriptors(
+                down_source, rows_source, config.descriptors, voxel_size=voxel, extractor=extractor, side="source", original=source
+            )
+            desc_target = compute_descriptors(
+                down_target, rows_target, config.descriptors, voxel_size=voxel, extractor=extractor, side="target", original=target
+            )
+        else:
+            given_desc_source, given_desc_target = _pair("descriptors", descriptors)
+            desc_source = as_float_matrix("desc_source", given_desc_source, dtype=np.float32)
+            desc_target = as_float_matrix("desc_target", given_desc_target, dtype=np.float32)
+            for side, desc, keys in (("source", desc_source, keypoints_source), ("target", desc_target, keypoints_target)):
+                if len(desc) != len(keys):
+                    raise InvalidInputError(
+                        f"desc_{side}: expected {len(keys)} rows like keypoints_{side}, got shape {desc.shape}"
+                    )
+
+    # 4. Putative matches: nearest neighbours in descriptor space (and, for the solver's
+    # consensus, every source keypoint's nearest target, see SolveConfig.consensus).
+    solve_config = config.solve
+    on_nearest = solve_config.method == "ransac" and solve_config.consensus == "nearest"
+    with _timed(timings, "match"):
+        matches = match(desc_source, desc_target, config.match, mutual=config.mutual)
+        nearest = match(desc_source, desc_target, config.match, mutual=False) if on_nearest and config.mutual else matches
+
+    parameters: dict[str, Any] = {
+        "voxel_size": voxel,
+        "normal_radius": config.descriptors.normal_radius_factor * voxel,
+        "feature_radius": config.descriptors.feature_radius_factor * voxel,
+        "mutual": config.mutual,
+        "solve_max_correspondence_distance": config.solve_distance,
+        "num_points_source": len(cloud_source.points),
+        "num_points_target": len(cloud_target.points),
+        "num_downsampled_source": len(down_source.points),
+        "num_downsampled_target": len(down_target.points),
+    }
+    evidence = dict(
+        keypoints_source=keypoints_source,
+        keypoints_target=keypoints_target,
+        putative_matches=matches.pairs,
+        descriptor_distances=matches.distances,
+        parameters=parameters,
+        config=config,
+    )
+    min_inliers = config.solve.min_inliers
+    if len(matches) < min_inliers:
+        # Too few matches for any verdict to reach min_inliers; RMBP's graph would be degenerate.
+        timings["total"] = time.perf_counter() - start
+        return _failed(
+            f"only {len(matches)} putative matches, fewer than min_inliers = {min_inliers}",
+            prior=np.full(len(matches), 0.5),
+            belief=None,
+            kept=np.zeros(len(matches), dtype=bool),
+            timings=timings,
+            **evidence,
+        )
+
+    # 5. Filter: RMBP's beliefs (or a baseline's keep-all) decide what the solver sees.
+    with _timed(timings, "filter"):
+        filtered = filter_matches(keypoints_source, keypoints_target, matches, config.filter, voxel_size=voxel)
+    kept_pairs = matches.pairs[filtered.kept]
+    # With a wider consensus set a few kept matches (or none, when the others are sampled too)
+    # suffice; otherwise the kept ones must reach min_inliers on their own.
+    on_putative = solve_config.method == "ransac" and solve_config.consensus == "putative"
+    if on_nearest:
+        needed = 3 if solve_config.unkept_weight == 0 else 0
+    else:
+        needed = 3 if on_putative else min_inliers
+    if len(kept_pairs) < needed:
+        timings["total"] = time.perf_counter() - start
+        return _failed(
+            f"the filter kept {len(kept_pairs)} of {len(matches)} matches, fewer than "
+            + (f"the {needed} a RANSAC sample needs" if needed == 3 else f"min_inliers = {min_inliers}"),
+            prior=filtered.prior,
+            belief=filtered.belief,
+            kept=filtered.kept,
+            timings=timings,
+            **evidence,
+        )
+
+    # 6. Solve: a rigid transform from the kept matches.
+    distance = config.solve_distance
+    margin: float | None = None
+    T_runner_up: NDArray[np.float64] | None = None
+    with _timed(timings, "solve"):
+        weights = None
+        if config.filter.sampling_weights and filtered.belief is not None:
+            weights = filtered.belief[filtered.kept]
+        if on_nearest or on_putative:
+            # Samples mostly (or only) from the kept matches, support from the wider set.
+            pool = nearest.pairs if on_nearest else matches.pairs
+            sample_weights = np.full(len(pool), solve_config.unkept_weight if on_nearest else 0.0)
+            rows = _rows_in(pool, kept_pairs, len(keypoints_source))
+            kept_weight = np.ones(len(kept_pairs)) if weights is None else np.maximum(weights, 1e-12)
+            sample_weights[rows[rows >= 0]] = kept_weight[rows >= 0]
+            pool_source = keypoints_source[pool[:, 0]]
+            pool_target = keypoints_target[pool[:, 1]]
+            every = solve(pool_source, pool_target, solve_config, max_correspondence_distance=distance, sampling_weights=sample_weights)
+            if solve_config.uniform_stream and on_nearest:
+                # A second stream of samples drawn uniformly from the whole candidate set, as a
+                # plain RANSAC (Open3D's) draws them: when the filter kept mostly wrong matches,
+                # the weighted stream settles on their basin and never proposes the true pose.
+                plain = solve(pool_source, pool_target, solve_config, max_correspondence_distance=distance)
+                every = replace(
+                    every,
+                    iterations=every.iterations + plain.iterations,
+                    hypotheses=np.concatenate([every.hypotheses, plain.hypotheses]),
+                    hypothesis_support=np.concatenate([every.hypothesis_support, plain.hypothesis_support]),
+                )
+                if plain.num_inliers > every.num_inliers:
+                    every = replace(every, T_target_source=plain.T_target_source)
+            T_chosen, hypothesis_fitness = every.T_target_source, None
+            if solve_config.verify == "fitness" and len(every.hypotheses) > 1:
+                hypothesis_fitness, hypothesis_rmse = keypoint_fitness(
+                    keypoints_source, keypoints_target, every.hypotheses, max_correspondence_distance=distance
+                )
+                # Among the hypotheses with enough support to count as a registration (all, if
+                # none has): highest fitness, then lowest rmse, then best supported.
+                eligible = every.hypothesis_support >= min_inliers
+                if not eligible.any():
+                    eligible[:] = True
+                score = np.where(eligible, hypothesis_fitness, -1.0)
+                order = np.lexsort((np.arange(len(every.hypotheses)), hypothesis_rmse, -score))
+                T_chosen = every.hypotheses[order[0]]
+                parameters["chosen_hypothesis"] = int(order[0])
+                parameters["chosen_keypoint_fitness"] = float(hypothesis_fitness[order[0]])
+            residual_pool = np.linalg.norm(pool_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - pool_target, axis=1)
+            if solve_config.verify == "fitness" and len(every.hypotheses):
+                margin, T_runner_up = _runner_up(
+                    T_chosen,
+                    every,
+                    keypoints_source,
+                    keypoints_target,
+                    distance=distance,
+                    basin_distance=solve_config.basin_factor * voxel,
+                    min_support=min_inliers,
+                    chosen_support=int(np.count_nonzero(residual_pool < distance)),
+                    rival_support_ratio=solve_config.rival_support_ratio,
+                    parameters=parameters,
+                )
+            kept_source = keypoints_source[kept_pairs[:, 0]]
+            kept_target = keypoints_target[kept_pairs[:, 1]]
+            residual_kept = np.linalg.norm(kept_source @ T_chosen[:3, :3].T + T_chosen[:3, 3] - kept_target, axis=1)
+            solved = SolveResult(
+                T_target_source=T_chosen,
+                inliers=residual_kept < distance,
+                iterations=every.iterations,
+                max_correspondence_distance=distance,
+                support=int(np.count_nonzero(residual_pool < distance)) if len(every.hypotheses) else 0,
+                hypotheses=every.hypotheses,
+                hypothesis_support=every.hypothesis_support,
+                hypothesis_fitness=hypothesis_fitness,
+            )
+            parameters["num_consensus_candidates"] = len(pool)
+            parameters["num_hypotheses"] = len(every.hypotheses)
+        else:
+            solved = solve(
+                keypoints_source[kept_pairs[:, 0]],
+                keypoints_target[kept_pairs[:, 1]],
+                solve_config,
+                max_correspondence_distance=distance,
+                sampling_weights=weights,
+            )
+        T_target_source = solved.T_target_source
+        fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, distance)
+    converged = solved.num_inliers >= min_inliers
+    reason = None
+    if converged and margin is not None and solve_config.min_margin is not None and margin < solve_config.min_margin:
+        converged = False
+        reason = (
+            f"the evidence does not single out one pose: the best pose's keypoint fitness "
+            f"{parameters['chosen_keypoint_fitness']:.3f} beats the best pose of another basin "
+            f"({parameters['runner_up_keypoint_fitness']:.3f}, see T_runner_up) by a margin of {margin:.3f}, "
+            f"below min_margin = {solve_config.min_margin:g}"
+        )
+    elif not converged:
+        pool_size, pool_name = (
+            (len(nearest), "nearest-descriptor")
+            if on_nearest
+            else ((len(matches), "putative") if on_putative else (len(kept_pairs), "kept"))
+        )
+        reason = (
+            f"{solved.num_inliers} of {pool_size} {pool_name} matches agree with the best transform "
+            f"(within {config.solve_distance:g}), fewer than min_inliers = {min_inliers}"
+        )
+
+    # 7. Refine: point-to-plane ICP, only from a pose the evidence supports.
+    if config.refine.icp and converged:
+        with _timed(timings, "refine"):
+            refined = refine(
+                down_source,
+                down_target,
+                T_target_source,
+                config.refine,
+                max_correspondence_distance=config.refine_distance,
+                normal_radius=config.descriptors.normal_radius_factor * voxel,
+            )
+        T_target_source, fitness, inlier_rmse = refined.T_target_source, refined.fitness, refined.inlier_rmse
+        parameters["refine_max_correspondence_distance"] = config.refine_distance
+
+    timings["total"] = time.perf_counter() - start
+    return RegistrationResult(
+        T_target_source=T_target_source,
+        converged=converged,
+        reason=reason,
+        fitness=fitness,
+        inlier_rmse=inlier_rmse,
+        num_inliers=solved.num_inliers,
+        prior=filtered.prior,
+        belief=filtered.belief,
+        kept=filtered.kept,
+        correspondence_set=kept_pairs,
+        inliers=solved.inliers,
+        iterations=solved.iterations,
+        timings=timings,
+        margin=margin,
+        T_runner_up=T_runner_up,
+        **evidence,  # type: ignore[arg-type]
+    )
+
+
+def _failed(reason: str, **fields: Any) -> RegistrationResult:
+    """A result that says the registration failed before the solver could run."""
+    kept = fields["kept"]
+    return RegistrationResult(
+        T_target_source=np.eye(4),
+        converged=False,
+        reason=reason,
+        fitness=0.0,
+        inlier_rmse=0.0,
+        num_inliers=0,
+        correspondence_set=fields["putative_matches"][kept],
+        inliers=np.zeros(int(np.count_nonzero(kept)), dtype=bool),
+        iterations=0,
+        **fields,
+    )
