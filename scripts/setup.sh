@@ -36,8 +36,9 @@ fi
 # Pinned lower bounds only; pip's cache keeps reinstalls cheap.
 stamp=".venv/.rmbp-requirements"
 # The harness's peers (kiss-matcher, ray) are installed too: `rmbp bench` runs every peer that
-# installs, and the test suite checks the Ray backend against the process pool.
-requirements="numpy>=2 pytest>=8 mypy>=1.10 maturin>=1.7,<2 faiss-cpu>=1.8 open3d-cpu>=0.18 matplotlib>=3.7 kiss-matcher>=1.0 ray>=2.9 hypothesis>=6"
+# installs, and the test suite checks the Ray backend against the process pool. torch (MVDesc;
+# PyPI's build is the CUDA one, about 3 GB, and runs on the CPU) and Pillow (reading RGB-D frames).
+requirements="numpy>=2 pytest>=8 mypy>=1.10 maturin>=1.7,<2 faiss-cpu>=1.8 open3d-cpu>=0.18 matplotlib>=3.7 kiss-matcher>=1.0 ray>=2.9 hypothesis>=6 torch>=2 pillow>=10"
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$requirements" ]; then
     say "installing Python packages into .venv"
     "$PY" -m pip install -q --upgrade pip

@@ -175,8 +175,18 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
     speed = [r for r in rows if r["suite"] == "speed"]
     assert all(r["error"] is None and r["reference_seconds"] > 0 for r in speed), speed
     report = (quick_run / "report.md").read_text()
-    for heading in ("## Registration", "## Correspondences", "## Outliers", "## Speed", "## Descriptors", "Machine:", "Versions:", "rmbp bench all"):
+    for heading in ("## Registration", "## Correspondences", "## Outliers", "## Speed", "## Descriptors", "## HPatches", "Machine:", "Versions:", "rmbp bench all"):
         assert heading in report
+    # Descriptors: FPFH runs on the 3DMatch clouds, MVDesc says why it cannot (no RGB-D frames).
+    descriptors = {r["method"]: r for r in rows if r["suite"] == "descriptors"}
+    assert descriptors["fpfh"]["error"] is None and descriptors["fpfh"]["putative_precision"] > 0
+    assert "RGB-D frames" in descriptors["mvdesc-32"]["error"]
+    hpatches = {r["method"]: r for r in rows if r["suite"] == "hpatches"}
+    assert set(hpatches) == {"mvdesc-32", "tfeat", "fpfh"}
+    for method in ("mvdesc-32", "tfeat"):
+        assert hpatches[method]["error"] is None
+        assert 0.5 < hpatches[method]["verification_map"] <= 1 and 0 < hpatches[method]["matching_map"] <= 1
+    assert "not applicable" in hpatches["fpfh"]["error"]
     for plot in ("registration_recall", "correspondences", "outliers_uniform", "outliers_structured", "speed"):
         width, height = _png_size(quick_run / "plots" / f"{plot}.png")
         assert width > 200 and height > 100
@@ -188,13 +198,14 @@ def test_rerun_resumes_and_report_rebuilds_from_results(quick_run, capsys):
     rows = read_rows(results)
     # Drop two finished rows and tear the last line, as an interrupted run would leave it.
     kept = [json.dumps(r) for r in rows if r["suite"] != "descriptors"]
+    dropped = len(rows) - len(kept)
     results.write_text("\n".join(kept) + "\n" + '{"suite": "regis')
     (quick_run / "report.md").unlink()
     status = main(["bench", "descriptors", "--data", str(require_data("3dmatch-redkitchen")), "--quick", "--out", str(quick_run), "--workers", "1", "--quiet"])
     assert status == 0
-    assert "1 new rows" in capsys.readouterr().out
+    assert f"{dropped} new rows" in capsys.readouterr().out
     again = read_rows(results)
-    assert len(again) == len(kept) + 1
+    assert len(again) == len(kept) + dropped
     (quick_run / "report.md").unlink()
     assert main(["bench", "report", str(quick_run)]) == 0
     assert "## Descriptors" in (quick_run / "report.md").read_text()

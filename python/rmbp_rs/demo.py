@@ -161,14 +161,18 @@ def run_registration_demo(
     seed: int = 0,
     inverse: bool = False,
     num_frames: int = 100,
+    descriptor: str = "fpfh",
 ) -> RegistrationDemoReport:
     """The full pipeline on the project's own scene: a textured room rendered to RGB-D along a
     camera path (rmbp_rs.synthetic), fused into two fragments of `num_frames // 2` frames each,
-    registered (FPFH + RMBP + RANSAC), and compared with the truth from the camera poses.
-    `inverse` registers the first fragment into the second instead."""
+    registered (FPFH + RMBP + RANSAC; `descriptor="mvdesc"` or `"mvdesc+fpfh"` describes the
+    keypoints from the rendered images instead), and compared with the truth from the camera
+    poses. `inverse` registers the first fragment into the second instead."""
     from rmbp_rs.fragments import build_fragment, fragment_ground_truth, fragment_overlap
-    from rmbp_rs.pipeline import inlier_mask, register
+    from rmbp_rs.pipeline import DescriptorConfig, RegistrationConfig, inlier_mask, register
     from rmbp_rs.synthetic import render_sequence
+
+    config = RegistrationConfig(descriptors=DescriptorConfig(kind=descriptor))
 
     seconds: dict[str, float] = {}
     with contextlib.ExitStack() as stack:
@@ -187,7 +191,7 @@ def run_registration_demo(
         source, target = (first, second) if inverse else (second, first)
         T_target_source_truth = fragment_ground_truth(target, source)
         overlap = fragment_overlap(target, source)
-        result = register(source, target)
+        result = register(source, target, config=config)
         seconds.update({f"register.{k}": v for k, v in result.timings.items()})
         rotation_error, translation_error = pose_errors(result.T_target_source, T_target_source_truth)
         mask = inlier_mask(result)
@@ -204,7 +208,7 @@ def run_registration_demo(
                 correspondence_set_kept=result.correspondence_set[result.inliers],
                 correspondence_set_rejected=result.putative_matches[~mask],
                 title=(
-                    f"rmbp demo: rotation error {rotation_error:.2f} deg, translation error "
+                    f"rmbp demo ({descriptor}): rotation error {rotation_error:.2f} deg, translation error "
                     f"{translation_error * 100:.1f} cm; {result.num_putative} putative, {result.num_kept} kept by RMBP, "
                     f"{int(mask.sum())} kept and agreeing, {result.num_inliers} in the consensus"
                 ),

@@ -41,13 +41,14 @@ def add_bench_command(subparsers: Any) -> argparse.ArgumentParser:
 
     parser: argparse.ArgumentParser = subparsers.add_parser(
         "bench",
-        help="the evaluation harness: registration, correspondences, outliers, speed, descriptors",
+        help="the evaluation harness: registration, correspondences, outliers, speed, descriptors, hpatches",
         description="Runs a benchmark suite ('all' for every suite) on real data and writes OUT/results.jsonl "
         "(one row per case and method, appended as each finishes; a rerun skips finished rows), OUT/report.md and "
-        "OUT/plots/. `rmbp bench report DIR` rebuilds the report from DIR's results alone.",
+        "OUT/plots/. `rmbp bench report DIR` rebuilds the report from DIR's results alone; `rmbp bench hpatches [DIR]` "
+        "runs the paper's table 1 on an HPatches sequence folder (default: hpatches-v_churchill under the data root).",
     )
     parser.add_argument("suite", choices=(*SUITES, "all", "report"), help="the suite to run, or 'report'")
-    parser.add_argument("report_dir", nargs="?", default=None, help="with 'report': the results folder")
+    parser.add_argument("report_dir", nargs="?", default=None, help="with 'report': the results folder; with 'hpatches': the sequence folder")
     parser.add_argument(
         "--data",
         action="append",
@@ -96,8 +97,10 @@ def run_bench(args: argparse.Namespace) -> int:
             raise InvalidInputError("DIR: `rmbp bench report DIR` needs the results folder")
         print(f"report: {build_report(args.report_dir)}")
         return 0
-    if args.report_dir is not None:
-        raise InvalidInputError(f"{args.report_dir!r}: only `rmbp bench report` takes a folder argument; use --out")
+    if args.report_dir is not None and args.suite != "hpatches":
+        raise InvalidInputError(f"{args.report_dir!r}: only `rmbp bench report` and `rmbp bench hpatches` take a folder argument; use --out")
+    if args.suite == "hpatches" and args.report_dir is not None and not Path(args.report_dir).is_dir():
+        raise InvalidInputError(f"DIR: no such HPatches sequence folder {args.report_dir!r}")
     if len(args.corr) != len(args.gt):
         raise InvalidInputError(f"--gt: expected one --gt per --corr, got {len(args.corr)} --corr and {len(args.gt)} --gt")
     for flag, paths in (("--corr", args.corr), ("--gt", args.gt)):
@@ -115,12 +118,12 @@ def run_bench(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # Only the correspondence files were asked for: no pairs to prepare.
     files_only = args.data is None and bool(args.corr) and suites == ["correspondences"]
-    needs_pairs = any(s != "speed" for s in suites) and not files_only
+    needs_pairs = any(s not in ("speed", "hpatches") for s in suites) and not files_only
+    root = _data_root(args.data_root)
     prepared: list[tuple[Any, Path]] = []
     true_counts: dict[str, int] = {}
     if needs_pairs:
         specs = tuple(args.data) if args.data else DEFAULT_DATA
-        root = _data_root(args.data_root)
         training = training_frames_used(specs, data_root=root)
         if training is not None and not args.allow_training_frames:
             raise InvalidInputError(
@@ -148,6 +151,9 @@ def run_bench(args: argparse.Namespace) -> int:
             seed=args.seed,
             match_files=args.write_match_files,
             true_counts=true_counts,
+            out_dir=out,
+            data_root=root,
+            hpatches_dir=args.report_dir if args.suite == "hpatches" else None,
         )
     run = {
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),

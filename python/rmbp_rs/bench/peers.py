@@ -67,13 +67,13 @@ def _module_version(module: str, distribution: str) -> str | None:
 
 
 def availability(package: str) -> str | None:
-    """`None` when `package` ("open3d", "kiss_matcher", "teaser", "ray") can run, else why not."""
+    """`None` when `package` ("open3d", "kiss_matcher", "teaser", "ray", "torch") can run, else why not."""
     if package == "teaser":
         for module in ("teaserpp_python", "teaser_python"):
             if _module_version(module, "cmeel-teaser-plusplus") is not None:
                 return None
         return TEASER_REASON
-    distribution = {"open3d": "open3d-cpu", "kiss_matcher": "kiss-matcher", "ray": "ray"}[package]
+    distribution = {"open3d": "open3d-cpu", "kiss_matcher": "kiss-matcher", "ray": "ray", "torch": "torch"}[package]
     if _module_version(package, distribution) is None:
         return f"{package}: not installed (pip install {distribution})"
     return None

@@ -330,27 +330,59 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
     lines = [
         "## Descriptors",
         "",
-        "Same keypoints for every descriptor (the pipeline's default: every voxel-downsampled point, at most 5,000). "
-        "Putative (mutual) precision and recall at 0.1 m (recall: of the source keypoints with a target keypoint within "
-        "0.1 m under the truth); feature-match recall: pairs whose precision exceeds 5%; time per 1,000 descriptors "
-        "including downsampling and normals. MVDesc, its ablations and TFeat join this table with issue 11.",
+        "Same keypoints for every descriptor (the pipeline's default: every voxel-downsampled point, at most 5,000), "
+        "same pairs. Putative (mutual) precision and recall at 0.1 m (recall: of the source keypoints with a target "
+        "keypoint within 0.1 m under the truth); feature-match recall: pairs whose precision exceeds 5%; registration "
+        "recall (RMSE < 0.2 m) with RMBP (the pipeline's defaults) and without it (the same solver on every nearest "
+        "match); time per 1,000 descriptors (MVDesc and TFeat: frames read, views chosen, patches cut and the network). "
+        "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs); `mvdesc-32-step400` is "
+        "the shipped model's snapshot at the ablations' 400 steps, their equal-budget reference; `mvdesc+fpfh` unites "
+        "both descriptors' putative matches before the filter.",
         "",
     ]
     ok = [r for r in rows if not r.get("error")]
     table = []
-    for (method, split), mine in sorted(_by(ok, "method", "split").items()):
+    for (method, dataset, split), mine in sorted(_by(ok, "method", "dataset", "split").items(), key=lambda item: (item[0][1], item[0][2], item[0][0])):
         table.append(
             [
                 method,
+                dataset,
                 split,
                 len(mine),
                 _mean(r["putative_precision"] for r in mine),
-                _mean(r["putative_recall"] for r in mine),
+                _mean(r.get("putative_recall") for r in mine),
                 sum(r["feature_match"] for r in mine) / len(mine),
+                _mean(float(bool(r.get("success"))) for r in mine),
+                _mean(float(bool(r.get("success_no_filter"))) for r in mine),
                 _mean(r["seconds_per_1000"] for r in mine),
+                _mean(r.get("seconds_registration") for r in mine),
             ]
         )
-    lines += _table(["descriptor", "split", "pairs", "mean precision", "mean recall", "feature-match recall", "s / 1000"], table)
+    lines += _table(
+        ["descriptor", "data", "split", "pairs", "mean precision", "mean recall", "feature-match recall", "recall with RMBP",
+         "recall without", "s / 1000 descriptors", "s registration"],
+        table,
+    )  # fmt: skip
+    return lines
+
+
+def _hpatches(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## HPatches (the paper's table 1)",
+        "",
+        "One sequence (see the case column): Harris keypoints of image 1 carried to images 2-6 by the homographies, "
+        "six warped patches per keypoint split (seeded) into two halves of three; single-view descriptors (TFeat, "
+        "`mvdesc-32-single`) describe a half by its first patch. Verification, matching and retrieval mAP as defined in "
+        "`rmbp_rs.bench.hpatches`. The paper reports MVDesc-32 at 0.921 verification mAP on the full HPatches "
+        "benchmark; one sequence is not that benchmark.",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    table = [
+        [r["method"], r["case"], r["num_input"], r["verification_map"], r["matching_map"], r["retrieval_map"], r["seconds"]]
+        for r in sorted(ok, key=lambda r: -r["matching_map"])
+    ]
+    lines += _table(["descriptor", "case", "keypoints", "verification mAP", "matching mAP", "retrieval mAP", "seconds"], table)
     return lines
 
 
@@ -381,6 +413,7 @@ _SECTIONS: dict[str, Callable[[list[dict[str, Any]], Path], list[str]]] = {
     "outliers": _outliers,
     "speed": _speed,
     "descriptors": _descriptors,
+    "hpatches": _hpatches,
 }
 
 

@@ -30,7 +30,6 @@ SPEED_SIZES = {
     "rmbp-filter-cli": (38550,),
 }
 SPEED_SIZES_QUICK = {"putative_matches": (1000,), "ransac": (1000,), "rmbp": (5000,), "rmbp-filter-cli": (5000,)}
-DESCRIPTORS = ("fpfh",)
 OUTLIER_PAIRS, OUTLIER_PAIRS_QUICK = 3, 1
 QUICK_PAIRS = 3
 QUICK_RATIOS = (1 / 4, 1 / 64)
@@ -67,8 +66,18 @@ def plan(
     seed: int = 0,
     match_files: str | None = None,
     true_counts: dict[str, int] | None = None,
+    out_dir: Path | None = None,
+    data_root: Path | None = None,
+    hpatches_dir: str | None = None,
 ) -> list[dict[str, Any]]:
-    """The (case, method) tasks of `suite` over the prepared pairs (and correspondence files)."""
+    """The (case, method) tasks of `suite` over the prepared pairs (and correspondence files).
+
+    `out_dir` holds the descriptors suite's cache; `data_root` is where TFeat's weights
+    (`tfeat/tfeat-liberty.params`) and the default HPatches sequence (`hpatches-v_churchill`) are.
+    """
+    from rmbp_rs.bench.descriptors import DESCRIPTOR_METHODS
+    from rmbp_rs.bench.hpatches import HPATCHES_METHODS
+
     if suite not in SUITES:
         raise InvalidInputError(f"SUITE: expected one of {', '.join(SUITES)}, got {suite!r}")
     if quick:
@@ -106,10 +115,19 @@ def plan(
             for size in sizes[stage]:
                 repeats = 5 if size <= 5000 else (3 if size <= 50000 else 1)
                 add(f"{stage}/{size}", stage, requires, {"size": size, "repeats": repeats})
-    else:  # descriptors
-        for method in _pick(methods, DESCRIPTORS, suite):
+    elif suite == "descriptors":
+        tfeat = str((data_root or Path(".")) / "tfeat" / "tfeat-liberty.params")
+        for method in _pick(methods, DESCRIPTOR_METHODS, suite):
+            requires = None if method == "fpfh" else "torch"
             for spec, path in pairs:
-                add(spec.name, method, None, {"path": str(path)})
+                add(spec.name, method, requires, {"path": str(path), "out": str(out_dir or Path(".")), "tfeat": tfeat})
+    else:  # hpatches
+        folder = hpatches_dir or str((data_root or Path(".")) / "hpatches-v_churchill")
+        tfeat = str((data_root or Path(".")) / "tfeat" / "tfeat-liberty.params")
+        known = ("mvdesc-32", "tfeat", "fpfh") if quick and methods is None else HPATCHES_METHODS
+        for method in _pick(methods, known, suite):
+            payload = {"folder": folder, "tfeat": tfeat, "keypoints": 300 if quick else 1000}
+            add(f"hpatches/{Path(folder).name}", method, "torch" if HPATCHES_METHODS[method] else None, payload)
     return tasks
 
 

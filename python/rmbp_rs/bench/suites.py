@@ -35,7 +35,7 @@ __all__ = [
     "run_task",
 ]
 
-SUITES = ("registration", "correspondences", "outliers", "speed", "descriptors")
+SUITES = ("registration", "correspondences", "outliers", "speed", "descriptors", "hpatches")
 # 3DMatch's success test, and the later papers' (RE < 15 deg and TE < 0.3 m).
 RECALL_RMSE = 0.2
 RECALL_RE_DEG = 15.0
@@ -412,30 +412,15 @@ def _filter_cli(p: NDArray[np.float64], q: NDArray[np.float64], repeats: int) ->
 
 
 def _descriptors(task: dict[str, Any], row: dict[str, Any]) -> None:
-    pair = load_prepared(task["input"]["path"])
-    if task["method"] != "fpfh":
-        raise RuntimeError(f"descriptor {task['method']!r} is not available yet (MVDesc: issue 11)")
-    # Keypoints of the source with a target keypoint within 0.1 m under the truth: the matches
-    # a perfect descriptor could find (the recall's denominator).
-    from rmbp_rs._engine import putative_matches
+    from rmbp_rs.bench.descriptors import run_descriptor_task
 
-    moved = transform_points(pair.T_truth, pair.keypoints_source)
-    closest = putative_matches(moved, pair.keypoints_target, mutual=False)
-    matchable = int(np.count_nonzero(closest.distances < LABEL_DISTANCE**2))
-    precision = float(pair.is_true.mean()) if len(pair.is_true) else 0.0
-    count = len(pair.keypoints_source) + len(pair.keypoints_target)
-    row.update(
-        split=pair.spec.split,
-        overlap=pair.spec.overlap,
-        num_input=int(len(pair.mutual)),
-        input_inlier_ratio=precision,
-        putative_precision=precision,
-        putative_recall=int(pair.is_true.sum()) / matchable if matchable else None,
-        feature_match=bool(precision > 0.05),
-        seconds=pair.feature_seconds,
-        seconds_per_1000=pair.feature_seconds / count * 1000,
-        dimension=int(pair.desc_source.shape[1]),
-    )
+    run_descriptor_task(task, row)
+
+
+def _hpatches(task: dict[str, Any], row: dict[str, Any]) -> None:
+    from rmbp_rs.bench.hpatches import run_hpatches_task
+
+    run_hpatches_task(task, row)
 
 
 _RUNNERS = {
@@ -444,6 +429,7 @@ _RUNNERS = {
     "outliers": _outliers,
     "speed": _speed,
     "descriptors": _descriptors,
+    "hpatches": _hpatches,
 }
 
 

@@ -5,11 +5,12 @@
     rmbp filter MATCH_FILE [-o OUT] [--belief-threshold T] [--json]
     rmbp register SOURCE TARGET [...]            (see `rmbp register --help`)
     rmbp fragments SEQUENCE_DIR OUT_DIR [--frames-per-fragment 50]
+    rmbp train-mvdesc --data DIR --frames 0:600 --out weights.pt [...]  (see `rmbp train-mvdesc --help`)
     rmbp bench SUITE [--data DIR ...] [--out DIR] ...  (see `rmbp bench --help`)
     rmbp bench report DIR
 
 One module per command, parsing and printing only: `demo.py`, `filter.py`, `register.py`,
-`fragments.py` here, `rmbp bench` in `rmbp_rs.bench.cli`. Each adds its sub-parser with
+`fragments.py`, `train.py` here, `rmbp bench` in `rmbp_rs.bench.cli`. Each adds its sub-parser with
 `add_<command>_command` and sets the handler `main` calls.
 """
 
@@ -24,6 +25,7 @@ from rmbp_rs.cli.demo import add_demo_command
 from rmbp_rs.cli.filter import add_filter_command
 from rmbp_rs.cli.fragments import add_fragments_command
 from rmbp_rs.cli.register import add_register_command
+from rmbp_rs.cli.train import add_train_command
 
 __all__ = ["main"]
 
@@ -39,6 +41,7 @@ def _parser() -> argparse.ArgumentParser:
 
     add_bench_command(commands)
     add_fragments_command(commands)
+    add_train_command(commands)
     return parser
 
 

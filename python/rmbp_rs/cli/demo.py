@@ -33,6 +33,10 @@ def add_demo_command(subparsers: Any) -> argparse.ArgumentParser:
     demo.add_argument("--workdir", default=None, help="keep the rendered sequence and fragments here (default: a temporary folder)")
     demo.add_argument("--stress", action="store_true", help="the engine alone: RMBP + RANSAC on stress matches")
     demo.add_argument("--inlier-ratio", type=_fraction, default=1 / 64, help="with --stress: true matches / all matches (default 1/64)")
+    demo.add_argument(
+        "--descriptor", default="fpfh", choices=("fpfh", "mvdesc", "mvdesc+fpfh"),
+        help="descriptor of the registration demo (mvdesc: from the rendered images; default fpfh)",
+    )  # fmt: skip
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
     demo.set_defaults(handler=_demo)
@@ -63,12 +67,14 @@ def _registration_demo(args: argparse.Namespace) -> int:
     from rmbp_rs.demo import run_registration_demo
 
     start = time.perf_counter()
-    report = run_registration_demo(args.workdir, png=args.png or None, seed=args.seed, inverse=args.inverse)
+    report = run_registration_demo(
+        args.workdir, png=args.png or None, seed=args.seed, inverse=args.inverse, descriptor=args.descriptor
+    )
     total = time.perf_counter() - start
     if args.json:
         print(json.dumps({**asdict(report), "total_seconds": total}, indent=2))
         return 0 if report.converged else 1
-    print("rmbp demo: a generated textured room, rendered to RGB-D (100 frames), fused into two fragments")
+    print(f"rmbp demo: a generated textured room, rendered to RGB-D (100 frames), fused into two fragments; descriptor {args.descriptor}")
     print(f"  fragments overlap {report.overlap:.0%}; registering the {'first into the second' if args.inverse else 'second into the first'}")
     status = "registered" if report.converged else f"FAILED: {report.reason}"
     print(

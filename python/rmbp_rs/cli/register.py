@@ -52,7 +52,15 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
     defaults = RegistrationConfig()
     parser.add_argument("source", help="point cloud (.ply/.pcd/.xyz/.pts) or an RGB-D sequence folder (with --source-frames)")
     parser.add_argument("target", help="point cloud (.ply/.pcd/.xyz/.pts) or an RGB-D sequence folder (with --target-frames)")
-    parser.add_argument("--descriptor", default=defaults.descriptors.kind, help="descriptor kind (default fpfh)")
+    parser.add_argument(
+        "--descriptor", default=defaults.descriptors.kind,
+        help="descriptor kind: fpfh (default), mvdesc (from the RGB-D frames of sequence-folder inputs), mvdesc+fpfh "
+        "(both descriptors' matches united), or any kind registered with register_descriptor",
+    )  # fmt: skip
+    parser.add_argument(
+        "--mvdesc-weights", default=defaults.descriptors.mvdesc_weights,
+        help=f"MVDesc model: a shipped name or a weights file from `rmbp train-mvdesc` (default {defaults.descriptors.mvdesc_weights})",
+    )  # fmt: skip
     parser.add_argument("--voxel-size", type=float, default=defaults.downsample.voxel_size, help="voxel size in the clouds' unit (default 0.05)")
     parser.add_argument("--keypoints", choices=("voxel", "iss"), default=defaults.keypoints.method, help="keypoint detector (default voxel)")
     parser.add_argument("--max-keypoints", type=int, default=defaults.keypoints.max_count, help="keypoints per cloud (default 5000)")
@@ -93,7 +101,7 @@ def run_register(args: argparse.Namespace) -> int:
     config = RegistrationConfig(
         downsample=DownsampleConfig(voxel_size=args.voxel_size),
         keypoints=KeypointConfig(method=args.keypoints, max_count=args.max_keypoints),
-        descriptors=DescriptorConfig(kind=args.descriptor),
+        descriptors=DescriptorConfig(kind=args.descriptor, mvdesc_weights=args.mvdesc_weights),
         filter=FilterConfig(method=args.filter),
         solve=SolveConfig(method=args.solver),
         refine=RefineConfig(icp=bool(args.icp)),
@@ -165,6 +173,13 @@ def run_register(args: argparse.Namespace) -> int:
         print("  T_target_source =")
         for row in T:
             print("    " + " ".join(f"{v: .6f}" for v in row))
+        for side in ("source", "target"):
+            views = result.parameters.get(f"descriptor_views_{side}")
+            if views and (views.get("2", 0) or views.get("1", 0) or views.get("0", 0)):
+                print(
+                    f"  MVDesc {side}: {views['3']} keypoints seen in 3 frames, {views['2']} in 2 and {views['1']} in 1 "
+                    f"(views repeated), {views['0']} in none (left out of the matching)"
+                )
         print("  seconds " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
     return 0 if result.converged else 1
 

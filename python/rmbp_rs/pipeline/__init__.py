@@ -9,8 +9,10 @@ nests one per stage. Where each part lives:
                     RegistrationConfig, STRICT_MIN_MARGIN)
     clouds.py       load_cloud, downsample, detect_keypoints
     descriptors.py  the DescriptorExtractor protocol, FPFH, the registry of descriptor kinds
-                    (register_descriptor), compute_descriptors
-    matching.py     match (putative matches), descriptor_prior, filter_matches (RMBP or a baseline)
+                    (register_descriptor), compute_descriptors / compute_descriptor_sets
+    multiview.py    MVDesc from a Fragment's RGB-D frames (torch, imported when used)
+    matching.py     match (putative matches), unite_matches (several descriptors), descriptor_prior,
+                    filter_matches (RMBP or a baseline)
     solver.py       solve (RANSAC or FGR), keypoint_fitness, the runner-up behind the verdict
     refinement.py   refine (point-to-plane ICP)
     results.py      each stage's result and RegistrationResult, inlier_mask
@@ -39,11 +41,12 @@ from rmbp_rs.pipeline.descriptors import (
     DescriptorContext,
     DescriptorExtractor,
     FPFHExtractor,
+    compute_descriptor_sets,
     compute_descriptors,
     descriptor_extractor,
     register_descriptor,
 )
-from rmbp_rs.pipeline.matching import descriptor_prior, filter_matches, match
+from rmbp_rs.pipeline.matching import descriptor_prior, filter_matches, match, unite_matches
 from rmbp_rs.pipeline.refinement import refine
 from rmbp_rs.pipeline.registration import register
 from rmbp_rs.pipeline.results import FilterResult, RefineResult, RegistrationResult, SolveResult, inlier_mask
@@ -68,6 +71,7 @@ __all__ = [
     "STRICT_MIN_MARGIN",
     "SolveResult",
     "add_register_command",
+    "compute_descriptor_sets",
     "compute_descriptors",
     "descriptor_extractor",
     "descriptor_prior",
@@ -84,4 +88,5 @@ __all__ = [
     "register_descriptor",
     "run_register",
     "solve",
+    "unite_matches",
 ]

@@ -23,6 +23,14 @@ def _fpfh(config: DescriptorConfig) -> DescriptorExtractor:
     return FPFHExtractor()
 
 
+def _mvdesc(config: DescriptorConfig) -> DescriptorExtractor:
+    # torch is imported only when an MVDesc descriptor is computed (rmbp_rs.pipeline.multiview).
+    from rmbp_rs.pipeline.multiview import MVDescExtractor
+
+    return MVDescExtractor(config.mvdesc_weights)
+
+
 _DESCRIPTORS: dict[str, Callable[[DescriptorConfig], DescriptorExtractor]] = {
     "fpfh": _fpfh,
+    "mvdesc": _mvdesc,
 }

@@ -87,12 +87,18 @@ class DescriptorConfig:
     """The local descriptor at each keypoint.
 
     Attributes:
-        kind: a name registered with `register_descriptor`; built in: `"fpfh"` (Rusu 2009, Open3D
-            `compute_fpfh_feature`, 33-d). MVDesc registers itself as `"mvdesc"` when available.
+        kind: a name registered with `register_descriptor`, or several joined by `+`, whose
+            putative matches are united before the filter (the paper's MVDesc + FPFH). Built in:
+            `"fpfh"` (Rusu 2009, Open3D `compute_fpfh_feature`, 33-d) and `"mvdesc"` (the
+            multi-view descriptor of the RGB-D frames a Fragment was fused from; needs torch and a
+            cloud with views, see `rmbp_rs.pipeline.multiview`).
         normal_radius_factor: radius of the normal estimation, in voxel sizes.
         normal_max_nn: most neighbours in the normal estimation.
         feature_radius_factor: FPFH support radius, in voxel sizes.
         feature_max_nn: most neighbours in the FPFH histogram.
+        mvdesc_weights: the MVDesc model: a shipped name (`mvdesc.available_weights()`) or a
+            weights file written by `rmbp train-mvdesc`.
+        mvdesc_seed: seed of the views' choice (the first view of each keypoint is drawn).
     """
 
     kind: str = "fpfh"
@@ -100,15 +106,28 @@ class DescriptorConfig:
     normal_max_nn: int = 30
     feature_radius_factor: float = 5.0
     feature_max_nn: int = 100
+    mvdesc_weights: str = "mvdesc-32"
+    mvdesc_seed: int = 0
 
     def __post_init__(self) -> None:
         owner = "DescriptorConfig"
-        if not isinstance(self.kind, str) or self.kind not in _DESCRIPTORS:
-            raise _fail(owner, "kind", "one of " + ", ".join(repr(k) for k in sorted(_DESCRIPTORS)), self.kind)
+        parts = self.kind.split("+") if isinstance(self.kind, str) else [None]
+        if any(part not in _DESCRIPTORS for part in parts) or len(set(parts)) != len(parts):
+            raise _fail(
+                owner, "kind", "one of " + ", ".join(repr(k) for k in sorted(_DESCRIPTORS)) + " or several joined by '+'", self.kind
+            )
         _positive(owner, "normal_radius_factor", self.normal_radius_factor)
         _integer(owner, "normal_max_nn", self.normal_max_nn, 3)
         _positive(owner, "feature_radius_factor", self.feature_radius_factor)
         _integer(owner, "feature_max_nn", self.feature_max_nn, 3)
+        if not isinstance(self.mvdesc_weights, str) or not self.mvdesc_weights:
+            raise _fail(owner, "mvdesc_weights", "a shipped model name or a weights file path", self.mvdesc_weights)
+        _integer(owner, "mvdesc_seed", self.mvdesc_seed, 0)
+
+    @property
+    def kinds(self) -> tuple[str, ...]:
+        """The descriptor sets this config asks for, in order (one unless `kind` joins several)."""
+        return tuple(self.kind.split("+"))
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@ of descriptor kinds, and the pipeline's descriptor stage (`compute_descriptors`)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
@@ -18,6 +18,7 @@ __all__ = [
     "DescriptorContext",
     "DescriptorExtractor",
     "FPFHExtractor",
+    "compute_descriptor_sets",
     "compute_descriptors",
     "descriptor_extractor",
     "register_descriptor",
@@ -37,6 +38,8 @@ class DescriptorContext:
         side: `"source"` or `"target"`.
         original: the object the caller passed (a path, array, PointCloud or Fragment); MVDesc
             reads the RGB-D views and poses of a Fragment from it.
+        report: what the extractor wants the result to say (MVDesc: keypoints by number of
+            views); `register` copies it into `RegistrationResult.parameters`.
     """
 
     cloud: Any
@@ -45,6 +48,7 @@ class DescriptorContext:
     config: DescriptorConfig
     side: str
     original: Any = None
+    report: dict[str, Any] = field(default_factory=dict)
 
 
 @runtime_checkable
@@ -107,7 +111,9 @@ def register_descriptor(kind: str, factory: Callable[[DescriptorConfig], Descrip
 
 
 def descriptor_extractor(config: DescriptorConfig) -> DescriptorExtractor:
-    """The extractor registered for `config.kind`."""
+    """The extractor registered for `config.kind` (a single kind; see `compute_descriptor_sets`)."""
+    if len(config.kinds) != 1:
+        raise InvalidInputError(f"config.kind: {config.kind!r} joins several descriptors; use compute_descriptor_sets")
     return _DESCRIPTORS[config.kind](config)
 
 
@@ -120,11 +126,13 @@ def compute_descriptors(
     extractor: DescriptorExtractor | None = None,
     side: str = "source",
     original: Any = None,
+    report: dict[str, Any] | None = None,
 ) -> NDArray[np.float32]:
     """(K, D) float32 descriptors of the downsampled `cloud` at `keypoints`.
 
     `keypoints` is either (K,) integer rows of `cloud` (from `detect_keypoints`) or (K, 3) points.
-    `extractor` overrides the one registered for `config.kind`.
+    `extractor` overrides the one registered for `config.kind`. `report`, when given, receives
+    what the extractor reports (see `DescriptorContext.report`).
     """
     points = np.asarray(cloud.points)
     keys = np.asarray(keypoints)
@@ -135,8 +143,9 @@ def compute_descriptors(
         indices = None
         keypoint_points = as_float_matrix(f"keypoints_{side}", keys, dtype=np.float64, columns=3)
     context = DescriptorContext(
-        cloud=cloud, keypoint_indices=indices, voxel_size=voxel_size, config=config, side=side, original=original
-    )
+        cloud=cloud, keypoint_indices=indices, voxel_size=voxel_size, config=config, side=side, original=original,
+        report=report if report is not None else {},
+    )  # fmt: skip
     run = extractor if extractor is not None else descriptor_extractor(config)
     descriptors = np.asarray(run(points, keypoint_points, context))
     if descriptors.ndim != 2 or descriptors.shape[0] != len(keypoint_points):
@@ -144,3 +153,29 @@ def compute_descriptors(
             f"descriptors_{side}: the extractor returned shape {descriptors.shape}, expected ({len(keypoint_points)}, D)"
         )
     return np.ascontiguousarray(descriptors, dtype=np.float32)
+
+
+def compute_descriptor_sets(
+    cloud: Any,
+    keypoints: NDArray[np.int64] | NDArray[np.float64],
+    config: DescriptorConfig = DescriptorConfig(),
+    *,
+    voxel_size: float,
+    extractor: DescriptorExtractor | None = None,
+    side: str = "source",
+    original: Any = None,
+    report: dict[str, Any] | None = None,
+) -> list[NDArray[np.float32]]:
+    """One (K, D_i) descriptor array per kind of `config.kind` (`"mvdesc+fpfh"`: two), same rows.
+
+    `extractor` replaces a single kind's extractor; it cannot stand for a joined kind.
+    """
+    if extractor is not None and len(config.kinds) > 1:
+        raise InvalidInputError(f"extractor: replaces one descriptor kind, but config.kind is {config.kind!r}")
+    return [
+        compute_descriptors(
+            cloud, keypoints, replace(config, kind=kind), voxel_size=voxel_size, extractor=extractor, side=side,
+            original=original, report=report,
+        )  # fmt: skip
+        for kind in config.kinds
+    ]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -11,7 +12,7 @@ from rmbp_rs._engine import PutativeMatches, putative_matches, rmbp
 from rmbp_rs.pipeline.config import FilterConfig, MatchConfig
 from rmbp_rs.pipeline.results import FilterResult
 
-__all__ = ["descriptor_prior", "filter_matches", "match"]
+__all__ = ["descriptor_prior", "filter_matches", "match", "unite_matches"]
 
 
 def match(
@@ -20,6 +21,39 @@ def match(
     """Putative matches by nearest descriptor; `mutual` overrides `config.mutual` (default True)."""
     flag = mutual if mutual is not None else (config.mutual if config.mutual is not None else True)
     return putative_matches(desc_source, desc_target, mutual=flag, ratio=config.ratio)
+
+
+def unite_matches(sets: Sequence[PutativeMatches]) -> PutativeMatches:
+    """The union of several descriptors' putative matches (the paper's MVDesc + FPFH), sorted by
+    source index then target index.
+
+    One set is returned as it is. With several, a match's `distances` entry becomes its rank
+    fraction within its own set (0 = that descriptor's closest match, 1 = its farthest; the best
+    over the sets that found it), since raw distances of different descriptors share no scale;
+    `descriptor_prior` ranks them again, so priors stay comparable.
+    """
+    if len(sets) == 1:
+        return sets[0]
+    if not sets:
+        raise ValueError("sets: expected at least one PutativeMatches")
+    pairs, scores = [], []
+    for found in sets:
+        if len(found) == 0:
+            continue
+        ranks = np.empty(len(found), dtype=np.float64)
+        ranks[np.argsort(found.distances, kind="stable")] = np.arange(len(found))
+        pairs.append(found.pairs)
+        scores.append(ranks / max(len(found) - 1, 1))
+    if not pairs:
+        return sets[0]
+    every = np.concatenate(pairs)
+    score = np.concatenate(scores)
+    # Best score first, so np.unique's first occurrence of each pair is its best.
+    order = np.lexsort((score, every[:, 1], every[:, 0]))
+    every, score = every[order], score[order]
+    keep = np.ones(len(every), dtype=bool)
+    keep[1:] = np.any(every[1:] != every[:-1], axis=1)
+    return PutativeMatches(pairs=np.ascontiguousarray(every[keep]), distances=score[keep].astype(np.float32))
 
 
 def descriptor_prior(distances: ArrayLike, *, low: float = 0.3, high: float = 0.7) -> NDArray[np.float64]:

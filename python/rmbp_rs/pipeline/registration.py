@@ -5,7 +5,7 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import replace
-from typing import Any, Iterator
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -14,8 +14,8 @@ from rmbp_rs._core import InvalidInputError
 from rmbp_rs._validate import as_float_matrix
 from rmbp_rs.pipeline.clouds import CloudLike, detect_keypoints, downsample, load_cloud
 from rmbp_rs.pipeline.config import RegistrationConfig
-from rmbp_rs.pipeline.descriptors import DescriptorExtractor, compute_descriptors
-from rmbp_rs.pipeline.matching import filter_matches, match
+from rmbp_rs.pipeline.descriptors import DescriptorExtractor, compute_descriptor_sets
+from rmbp_rs.pipeline.matching import filter_matches, match, unite_matches
 from rmbp_rs.pipeline.refinement import _evaluate, refine
 from rmbp_rs.pipeline.results import RegistrationResult, SolveResult
 from rmbp_rs.pipeline.solver import _rows_in, _runner_up, keypoint_fitness, solve
@@ -44,7 +44,7 @@ def register(
     *,
     config: RegistrationConfig = RegistrationConfig(),
     keypoints: tuple[ArrayLike, ArrayLike] | None = None,
-    descriptors: tuple[ArrayLike, ArrayLike] | None = None,
+    descriptors: tuple[ArrayLike | Sequence[ArrayLike], ArrayLike | Sequence[ArrayLike]] | None = None,
     extractor: DescriptorExtractor | None = None,
 ) -> RegistrationResult:
     """Registers `source` into `target`'s frame: returns `T_target_source` and the evidence.
@@ -52,8 +52,10 @@ def register(
     `source`, `target`: see `load_cloud`. `keypoints=(kp_source, kp_target)` ((K, 3) points in
     each cloud's frame) replaces keypoint detection; with `descriptors=(desc_source,
     desc_target)` ((K, D) rows matching those keypoints) the descriptor stage is skipped too, so
-    any external descriptor plugs in. `extractor` replaces the one registered for
-    `config.descriptors.kind`.
+    any external descriptor plugs in; a list of arrays per side is several descriptors whose
+    putative matches are united (`unite_matches`). `extractor` replaces the one registered for
+    `config.descriptors.kind`. With `kind="mvdesc"` (or `"mvdesc+fpfh"`) both clouds must be
+    Fragments (or carry their RGB-D views the same way).
 
     Weak evidence is a result, not an exception: fewer than `config.solve.min_inliers` inliers
     gives `converged=False` with a `reason`. Bad input raises `InvalidInputError`.
@@ -88,32 +90,40 @@ def register(
             keypoints_target = as_float_matrix("keypoints_target", given_target, dtype=np.float64, columns=3)
             rows_source, rows_target = keypoints_source, keypoints_target
 
-    # 3. Descriptors, one row per keypoint.
+    # 3. Descriptors, one row per keypoint: one array per descriptor kind (two for "mvdesc+fpfh").
+    descriptor_report: dict[str, Any] = {}
     with _timed(timings, "descriptors"):
         if descriptors is None:
-            desc_source = compute_descriptors(
-                down_source, rows_source, config.descriptors, voxel_size=voxel, extractor=extractor, side="source", original=source
-            )
-            desc_target = compute_descriptors(
-                down_target, rows_target, config.descriptors, voxel_size=voxel, extractor=extractor, side="target", original=target
-            )
+            sets_source = compute_descriptor_sets(
+                down_source, rows_source, config.descriptors, voxel_size=voxel, extractor=extractor, side="source",
+                original=source, report=descriptor_report,
+            )  # fmt: skip
+            sets_target = compute_descriptor_sets(
+                down_target, rows_target, config.descriptors, voxel_size=voxel, extractor=extractor, side="target",
+                original=target, report=descriptor_report,
+            )  # fmt: skip
         else:
             given_desc_source, given_desc_target = _pair("descriptors", descriptors)
-            desc_source = as_float_matrix("desc_source", given_desc_source, dtype=np.float32)
-            desc_target = as_float_matrix("desc_target", given_desc_target, dtype=np.float32)
-            for side, desc, keys in (("source", desc_source, keypoints_source), ("target", desc_target, keypoints_target)):
-                if len(desc) != len(keys):
-                    raise InvalidInputError(
-                        f"desc_{side}: expected {len(keys)} rows like keypoints_{side}, got shape {desc.shape}"
-                    )
+            sets_source = _descriptor_sets("desc_source", given_desc_source, len(keypoints_source))
+            sets_target = _descriptor_sets("desc_target", given_desc_target, len(keypoints_target))
+            if len(sets_source) != len(sets_target):
+                raise InvalidInputError(
+                    f"descriptors: {len(sets_source)} descriptor arrays for the source but {len(sets_target)} for the target"
+                )
 
-    # 4. Putative matches: nearest neighbours in descriptor space (and, for the solver's
-    # consensus, every source keypoint's nearest target, see SolveConfig.consensus).
+    # 4. Putative matches: nearest neighbours in descriptor space, united over the descriptor
+    # sets (and, for the solver's consensus, every source keypoint's nearest target, see
+    # SolveConfig.consensus).
     solve_config = config.solve
     on_nearest = solve_config.method == "ransac" and solve_config.consensus == "nearest"
     with _timed(timings, "match"):
-        matches = match(desc_source, desc_target, config.match, mutual=config.mutual)
-        nearest = match(desc_source, desc_target, config.match, mutual=False) if on_nearest and config.mutual else matches
+        pairs_of_sets = list(zip(sets_source, sets_target))
+        matches = unite_matches([match(s, t, config.match, mutual=config.mutual) for s, t in pairs_of_sets])
+        nearest = (
+            unite_matches([match(s, t, config.match, mutual=False) for s, t in pairs_of_sets])
+            if on_nearest and config.mutual
+            else matches
+        )
 
     parameters: dict[str, Any] = {
         "voxel_size": voxel,
@@ -125,6 +135,8 @@ def register(
         "num_points_target": len(cloud_target.points),
         "num_downsampled_source": len(down_source.points),
         "num_downsampled_target": len(down_target.points),
+        "descriptor_kind": config.descriptors.kind if descriptors is None else f"{len(sets_source)} given",
+        **descriptor_report,
     }
     evidence = dict(
         keypoints_source=keypoints_source,
@@ -309,6 +321,21 @@ def register(
         T_runner_up=T_runner_up,
         **evidence,  # type: ignore[arg-type]
     )
+
+
+def _descriptor_sets(name: str, given: Any, rows: int) -> list[NDArray[np.float32]]:
+    """`given` (one (K, D) array, or a list of them) as float32 arrays of `rows` rows each."""
+    arrays = list(given) if isinstance(given, (list, tuple)) else [given]
+    if not arrays:
+        raise InvalidInputError(f"{name}: expected a (K, D) array or a non-empty list of them, got an empty {type(given).__name__}")
+    out = []
+    for number, array in enumerate(arrays):
+        label = name if len(arrays) == 1 else f"{name}[{number}]"
+        desc = as_float_matrix(label, array, dtype=np.float32)
+        if len(desc) != rows:
+            raise InvalidInputError(f"{label}: expected {rows} rows like the keypoints, got shape {desc.shape}")
+        out.append(desc)
+    return out
 
 
 def _failed(reason: str, **fields: Any) -> RegistrationResult:

@@ -1,0 +1,92 @@
+"""The training command's arguments, shared by `rmbp train-mvdesc` and `python -m mvdesc`."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["add_train_arguments", "run_train"]
+
+
+def _frames(text: str) -> range:
+    try:
+        start, stop = (int(part) for part in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--frames: expected START:STOP (e.g. 0:600), got {text!r}") from None
+    if start < 0 or stop <= start:
+        raise argparse.ArgumentTypeError(f"--frames: expected 0 <= START < STOP, got {text!r}")
+    return range(start, stop)
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    from mvdesc.settings import TrainSettings
+
+    d = TrainSettings()
+    parser.add_argument("--data", required=True, help="a posed RGB-D sequence folder (7-Scenes layout)")
+    parser.add_argument("--frames", type=_frames, required=True, help="START:STOP, the frames to train on")
+    parser.add_argument("--out", required=True, help="the weights file to write (.pt); OUT.ckpt and OUT.curve.png beside it")
+    parser.add_argument("--dim", type=int, default=32, choices=(32, 128), help="descriptor dimension")
+    parser.add_argument(
+        "--tower", default="auto", choices=("auto", "light", "matchnet"),
+        help="light: TFeat-sized on 32x32 views (for the CPU); matchnet: the paper's on 64x64; auto (default): matchnet "
+        "with --device cuda, light on the CPU",
+    )  # fmt: skip
+    parser.add_argument("--fusion", default="frn", choices=("frn", "pool"), help="Fuseption-ResNet or view pooling alone")
+    parser.add_argument("--views", type=int, default=3, help="views per keypoint (1 = single-view)")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--resume", action="store_true", help="continue from OUT.ckpt")
+    parser.add_argument("--steps", type=int, default=d.steps)
+    parser.add_argument("--batch", type=int, default=d.batch)
+    parser.add_argument("--optimizer", default=d.optimizer, choices=("sgd", "adam"))
+    parser.add_argument("--lr", type=float, default=d.lr)
+    parser.add_argument("--weight-decay", type=float, default=d.weight_decay)
+    parser.add_argument("--epoch-steps", type=int, default=d.epoch_steps, help="steps per epoch (the lr drops 30%% after each)")
+    parser.add_argument("--checkpoint-every", type=int, default=d.checkpoint_every)
+    parser.add_argument("--max-minutes", type=float, default=None, help="stop (and save) after this much training time")
+    parser.add_argument("--keep-at", type=int, nargs="*", default=(), help="steps at which to keep a copy of the weights as OUT@STEP.pt")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument("--support-radius", type=float, default=0.12, help="patch half-side at the point, metres")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def run_train(args: argparse.Namespace) -> int:
+    import sys
+
+    from mvdesc.model import ModelSpec
+    from mvdesc.patches import PatchSettings
+    from mvdesc.settings import TrainSettings
+    from mvdesc.training import train
+
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            print("error: --device cuda: torch sees no CUDA device here; use --device cpu", file=sys.stderr)
+            return 2
+    if not Path(args.data).is_dir():
+        print(f"error: --data: no such folder {args.data!r}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    checkpoint = out.with_name(out.name + ".ckpt")
+    if not args.resume and (out.exists() or checkpoint.exists()):
+        existing = str(out) if out.exists() else str(checkpoint)
+        print(f"error: --out: {existing!r} exists; pass --resume to continue its run, or choose another --out (nothing is overwritten)", file=sys.stderr)
+        return 2
+    try:
+        tower = args.tower if args.tower != "auto" else ("matchnet" if args.device == "cuda" else "light")
+        spec = ModelSpec(dim=args.dim, tower=tower, fusion=args.fusion, views=args.views)
+        settings = TrainSettings(
+            steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
+            epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
+            threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at),
+        )  # fmt: skip
+        train(
+            args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius),
+            device=args.device, resume=args.resume, progress=not args.quiet,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,204 @@
+"""MVDesc: the model's shapes, the multi-view patches, a few training steps, the shipped weights,
+and the descriptor in the registration pipeline (7-Scenes frames 600-999 only; 0-599 are training
+data and appear here only in the training test)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="MVDesc needs torch (pip install 'rmbp_rs[mvdesc]')")
+
+import mvdesc  # noqa: E402
+from mvdesc.model import MVDesc  # noqa: E402
+from mvdesc.patches import PatchSettings, choose_views, multiview_patches, visibility  # noqa: E402
+
+from conftest import require_data  # noqa: E402
+
+
+@pytest.mark.parametrize("tower,size", [("light", 32), ("matchnet", 64)])
+@pytest.mark.parametrize("dim", [32, 128])
+@pytest.mark.parametrize("fusion,views", [("frn", 3), ("pool", 3), ("frn", 1)])
+def test_model_gives_exactly_dim_unit_vectors(tower, size, dim, fusion, views):
+    model = MVDesc(dim=dim, tower=tower, fusion=fusion, views=views).eval()
+    out = model(torch.randn(5, views, size, size))
+    assert out.shape == (5, dim)
+    assert torch.allclose(out.norm(dim=1), torch.ones(5), atol=1e-5)
+    with pytest.raises(ValueError, match="patches: expected"):
+        model(torch.randn(5, views + 1, size, size))
+
+
+def test_fuseption_is_what_separates_frn_from_pool():
+    frn, pool = MVDesc(fusion="frn"), MVDesc(fusion="pool")
+    assert hasattr(frn, "fuseption") and frn.fuseption is not None and pool.fuseption is None
+    names = {n for n, _ in frn.fuseption.named_children()}
+    assert names == {"conv3x3", "conv1x3", "conv3x1", "conv6"}
+    assert frn.fuseption.conv6.out_channels == 64 and frn.fuseption.conv3x3.out_channels == 32
+
+
+def test_bad_model_arguments_name_themselves():
+    with pytest.raises(ValueError, match="tower"):
+        MVDesc(tower="vgg")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="views"):
+        MVDesc(views=0)
+
+
+def _camera_scene():
+    """A textured plane 2 m in front of three cameras that look at it from different sides."""
+    height, width = 120, 160
+    K = np.array([[100.0, 0, 80], [0, 100.0, 60], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    texture = rng.integers(0, 255, size=(height, width)).astype(np.uint8)
+    poses, grays, depths = [], [], []
+    for shift in (-0.2, 0.0, 0.2):
+        T = np.eye(4)
+        T[0, 3] = shift
+        poses.append(T)
+        # A fronto-parallel plane at z = 2: each camera sees the texture shifted by f * shift / z.
+        grays.append(np.roll(texture, -int(round(100 * shift / 2.0)), axis=1))
+        depths.append(np.full((height, width), 2.0, dtype=np.float32))
+    return np.stack(grays), np.stack(depths), K, np.stack(poses)
+
+
+def test_visibility_occlusion_and_view_choice():
+    gray, depth, K, T = _camera_scene()
+    points = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 1.0], [50.0, 0.0, 2.0]])  # on the plane, occluded, outside
+    seen = visibility(points, depth, K, T, PatchSettings())
+    assert seen.visible[0].all()
+    assert not seen.visible[1].any(), "a point in front of the measured surface is not what the frame saw"
+    assert not seen.visible[2].any()
+    chosen = choose_views(seen.visible, seen.rays, 3, np.random.default_rng(0))
+    assert sorted(chosen.frames[0].tolist()) == [0, 1, 2]
+    assert chosen.num_distinct.tolist() == [3, 0, 0]
+    assert (chosen.frames[1:] == -1).all()
+
+
+def test_fewer_views_repeat_and_say_so():
+    gray, depth, K, T = _camera_scene()
+    depth[1:] = 0  # only the first frame has depth
+    patches, selection = multiview_patches(np.array([[0.0, 0.0, 2.0]]), gray, depth, K, T, views=3, size=32)
+    assert selection.num_distinct.tolist() == [1]
+    assert selection.frames[0].tolist() == [0, 0, 0]
+    assert torch.equal(patches[0, 0], patches[0, 1])
+
+
+def test_patches_follow_the_metric_support():
+    gray, depth, K, T = _camera_scene()
+    small, _ = multiview_patches(np.array([[0.0, 0.0, 2.0]]), gray, depth, K, T, views=1, size=32, settings=PatchSettings(support_radius=0.05, orient=False))
+    large, _ = multiview_patches(np.array([[0.0, 0.0, 2.0]]), gray, depth, K, T, views=1, size=32, settings=PatchSettings(support_radius=0.3, orient=False))
+    # The plane's texture is white noise: a larger support averages more pixels per sample (the
+    # pyramid), so its patch varies less.
+    assert float(large.std()) < float(small.std())
+
+
+def test_training_a_few_steps_lowers_the_loss(tmp_path):
+    data = require_data("7scenes-redkitchen")
+    from mvdesc.model import ModelSpec
+    from mvdesc.settings import TrainSettings
+    from mvdesc.training import train
+
+    out = tmp_path / "tiny.pt"
+    settings = TrainSettings(
+        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2
+    )
+    meta = train(data, range(0, 40), out, ModelSpec(dim=32), settings, progress=False, log=lambda m: None)
+    state = torch.load(out.with_name(out.name + ".ckpt"), weights_only=False)
+    losses = [h["loss"] for h in state["history"] if "loss" in h]
+    assert losses[-1] < losses[0]
+    assert meta["training"]["frames"] == [0, 40] and meta["training"]["steps"] == 24
+    assert out.with_name("tiny.curve.png").is_file()
+    # Resuming continues from the checkpoint's step.
+    more = train(data, range(0, 40), out, ModelSpec(dim=32), TrainSettings(**{**settings.__dict__, "steps": 30}), resume=True, progress=False, log=lambda m: None)
+    assert more["training"]["steps"] == 30
+    described = mvdesc.Describer(out).describe_patches(torch.rand(4, 3, 32, 32) * 255)
+    assert described.shape == (4, 32)
+
+
+def test_shipped_weights_load_and_are_small():
+    from importlib import resources
+
+    names = mvdesc.available_weights()
+    assert mvdesc.default_weights() in names
+    for name in names:
+        path = resources.files("mvdesc") / "weights" / f"{name}.pt"
+        assert path.stat().st_size <= 10 * 1024 * 1024, name
+        describer = mvdesc.Describer(name)
+        assert describer.training["frames"] == [0, 600], "shipped weights are trained on 7-Scenes frames 0-599 only"
+
+
+def test_bad_weights_are_clear_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match="neither a file nor a shipped model"):
+        mvdesc.Describer("no-such-model")
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable MVDesc weights file"):
+        mvdesc.Describer(corrupt)
+
+
+def test_mvdesc_registers_7scenes_fragments_and_unites_with_fpfh():
+    data = require_data("7scenes-redkitchen")
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth
+    from rmbp_rs.pipeline import DescriptorConfig, RegistrationConfig, register
+    from rmbp_rs.stress import pose_errors
+
+    source = build_fragment(data, (650, 700))
+    target = build_fragment(data, (600, 650))
+    truth = fragment_ground_truth(target, source)
+    results = {}
+    for kind in ("mvdesc", "mvdesc+fpfh"):
+        result = register(source, target, config=RegistrationConfig(descriptors=DescriptorConfig(kind=kind)))
+        rotation, translation = pose_errors(result.T_target_source, truth)
+        assert result.converged and rotation < 5 and translation < 0.1, (kind, rotation, translation)
+        views = result.parameters["descriptor_views_source"]
+        assert sum(views.values()) == len(result.keypoints_source)
+        results[kind] = result
+    assert results["mvdesc+fpfh"].num_putative > results["mvdesc"].num_putative
+
+
+def test_mvdesc_on_a_bare_cloud_is_a_clear_error():
+    from rmbp_rs import InvalidInputError
+    from rmbp_rs.pipeline import DescriptorConfig, RegistrationConfig, register
+
+    cloud = np.random.default_rng(0).uniform(size=(2000, 3))
+    with pytest.raises(InvalidInputError, match="needs the RGB-D views"):
+        register(cloud, cloud, config=RegistrationConfig(descriptors=DescriptorConfig(kind="mvdesc")))
+    with pytest.raises(InvalidInputError, match="kind"):
+        DescriptorConfig(kind="mvdesc+sift")
+
+
+def test_unite_matches_keeps_each_pair_once_with_its_best_rank():
+    from rmbp_rs._engine import PutativeMatches
+    from rmbp_rs.pipeline import unite_matches
+
+    a = PutativeMatches(pairs=np.array([[0, 1], [2, 3], [4, 5]]), distances=np.array([0.1, 0.5, 0.9], dtype=np.float32))
+    b = PutativeMatches(pairs=np.array([[2, 3], [6, 7]]), distances=np.array([100.0, 900.0], dtype=np.float32))
+    united = unite_matches([a, b])
+    assert united.pairs.tolist() == [[0, 1], [2, 3], [4, 5], [6, 7]]
+    assert united.distances.tolist() == [0.0, 0.0, 1.0, 1.0]  # [2, 3] is b's best
+    assert unite_matches([a]) is a
+
+
+def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
+    from rmbp_rs.cli import main
+
+    cloud = tmp_path / "cloud.xyz"
+    np.savetxt(cloud, np.random.default_rng(0).uniform(size=(500, 3)))
+    assert main(["register", str(cloud), str(cloud), "--descriptor", "mvdesc"]) == 2
+    assert "needs the RGB-D views" in capsys.readouterr().err
+    assert main(["train-mvdesc", "--data", str(tmp_path / "missing"), "--frames", "0:10", "--out", str(tmp_path / "w.pt")]) == 2
+    assert "--data: no such folder" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train-mvdesc", "--data", str(tmp_path), "--frames", "10:5", "--out", str(tmp_path / "w.pt")])
+
+
+def test_average_precision_and_hpatches_maps():
+    from rmbp_rs.bench.hpatches import average_precision, hpatches_maps
+
+    # Ranked: hit, miss, hit -> AP = (1/1 + 2/3) / 2.
+    assert average_precision(np.array([3.0, 2.0, 1.0]), np.array([True, False, True])) == pytest.approx((1 + 2 / 3) / 2)
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(200, 16)).astype(np.float32)
+    perfect = hpatches_maps(a, a + 1e-3)
+    assert perfect == {"verification_map": 1.0, "matching_map": 1.0, "retrieval_map": 1.0}
+    chance = hpatches_maps(a, rng.normal(size=(200, 16)).astype(np.float32))
+    assert chance["matching_map"] < 0.1 and chance["retrieval_map"] < 0.1
