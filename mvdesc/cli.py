@@ -76,7 +76,7 @@ def run_train(args: argparse.Namespace) -> int:
         return 2
     try:
         tower = args.tower if args.tower != "auto" else ("matchnet" if args.device == "cuda" else "light")
-        spec = ModelSpec(dim=args.dim, tower=tower, fusion=args.fusion, views=args.views)
+        spec = ModelSpec(dim=args.dim, tower=tower, fusion=args.fusion, views=args.views)  # type: ignore[arg-type]
         settings = TrainSettings(
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,

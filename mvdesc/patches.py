@@ -245,7 +245,7 @@ def _centroid_angle(patches: torch.Tensor) -> torch.Tensor:
 
 
 def extract_patches(
-    gray: NDArray[np.uint8] | torch.Tensor,
+    gray: NDArray[np.uint8] | torch.Tensor | None,
     frames: NDArray[np.int64],
     pixels: NDArray[np.float32],
     depth: NDArray[np.float32],
@@ -260,9 +260,12 @@ def extract_patches(
     """(N, size, size) float32 patches in [0, 255] for N (frame, pixel, depth) views.
 
     `radius_scale` and `extra_angle` (per view) are training augmentations: a jittered support and
-    a turn added after orientation normalisation.
+    a turn added after orientation normalisation. `pyramid` (from a previous call's images) replaces
+    `gray`.
     """
     if pyramid is None:
+        if gray is None:
+            raise ValueError("gray: the images are needed when no pyramid is given")
         images = torch.as_tensor(np.asarray(gray), dtype=torch.float32) if not isinstance(gray, torch.Tensor) else gray.float()
         pyramid = _pyramid(images, 5)
     frame = torch.as_tensor(np.asarray(frames, dtype=np.int64))

@@ -362,7 +362,7 @@ def train(
         for key, value in stats.items():
             smoothed[key] = value if key not in smoothed else 0.95 * smoothed[key] + 0.05 * value
         if step % 20 == 0 or step == settings.steps:
-            history.append({"step": step, "lr": scheduler.get_last_lr()[0], **smoothed})
+            history.append({"step": step, "lr": float(scheduler.get_last_lr()[0]), **smoothed})
         if progress:
             _progress(step - session_start_step, settings.steps - session_start_step, smoothed, started)
         if step in settings.keep_at:
@@ -389,7 +389,7 @@ def _write_weights(
     data: str | os.PathLike[str], frame_ids: range, step: int, seconds: float, final: dict[str, float],
     num_tracks: int, num_val: int, device: str, log: Any,
 ) -> dict[str, Any]:
-    metadata = {
+    metadata: dict[str, Any] = {
         "format": "mvdesc.weights",
         "version": 1,
         "spec": spec.to_dict(),

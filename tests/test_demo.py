@@ -41,3 +41,11 @@ def test_demo_command(tmp_path):
     report = json.loads(completed.stdout)
     assert report["converged"] and report["rotation_error_deg"] < 2.0
     assert (tmp_path / "out.png").exists()
+
+
+def test_demo_with_mvdesc_describes_the_rendered_images(workdir):
+    pytest.importorskip("torch", reason="MVDesc needs torch")
+    report = run_registration_demo(workdir, descriptor="mvdesc")
+    assert report.converged, report.reason
+    assert report.rotation_error_deg < 2.0 and report.translation_error < 0.05, report
+    assert report.seconds["register.descriptors"] > 0

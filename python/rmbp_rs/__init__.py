@@ -5,6 +5,8 @@ the whole pipeline (downsample, keypoints, descriptors, matches, filter, solve, 
 rmbp_rs` needs NumPy alone: Open3D and torch are imported where they are used.
 """
 
+from typing import TYPE_CHECKING, Any
+
 from rmbp_rs._core import EngineFailure, InvalidInputError, __version__
 from rmbp_rs._engine import (
     PutativeMatches,
@@ -15,21 +17,46 @@ from rmbp_rs._engine import (
     rmbp,
 )
 from rmbp_rs.config import RansacConfig, RMBPConfig
-from rmbp_rs.fragments import Fragment, build_fragment, build_fragments, load_fragment, save_fragment
 from rmbp_rs.io import read_match_file, write_match_file
-from rmbp_rs.pipeline import (
-    DescriptorConfig,
-    DownsampleConfig,
-    FilterConfig,
-    KeypointConfig,
-    MatchConfig,
-    RefineConfig,
-    RegistrationConfig,
-    RegistrationResult,
-    SolveConfig,
-    register,
-)
-from rmbp_rs.sequence import RGBDSequence
+
+if TYPE_CHECKING:
+    from rmbp_rs.fragments import Fragment, build_fragment, build_fragments, load_fragment, save_fragment
+    from rmbp_rs.pipeline import (
+        DescriptorConfig,
+        DownsampleConfig,
+        FilterConfig,
+        KeypointConfig,
+        MatchConfig,
+        RefineConfig,
+        RegistrationConfig,
+        RegistrationResult,
+        SolveConfig,
+        register,
+    )
+    from rmbp_rs.sequence import RGBDSequence
+
+# The pipeline, fragments and sequences load on first use (PEP 562): the engine alone (and the
+# `rmbp filter` command) needs no more than NumPy and the extension.
+_LAZY = {
+    **dict.fromkeys(("Fragment", "build_fragment", "build_fragments", "load_fragment", "save_fragment"), "rmbp_rs.fragments"),
+    **dict.fromkeys(
+        ("DescriptorConfig", "DownsampleConfig", "FilterConfig", "KeypointConfig", "MatchConfig", "RefineConfig",
+         "RegistrationConfig", "RegistrationResult", "SolveConfig", "register"),
+        "rmbp_rs.pipeline",
+    ),  # fmt: skip
+    "RGBDSequence": "rmbp_rs.sequence",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        from importlib import import_module
+
+        value = getattr(import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'rmbp_rs' has no attribute {name!r}")
+
 
 __all__ = [
     "DescriptorConfig",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,18 +66,31 @@ def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
         raise InvalidInputError(
             f"match_file: header of {str(path)!r} says N = {count} but {len(body)} match lines follow"
         )
-    rows = np.empty((count, 7), dtype=np.float64)
-    for number, line in enumerate(body, start=2):
-        fields = line.split()
-        if len(fields) != 7:
-            raise InvalidInputError(
-                f"match_file: line {number} of {str(path)!r} has {len(fields)} fields, expected 7 "
-                f"(x1 y1 z1 x2 y2 z2 prior): {line!r}"
-            )
+    # Every line must hold exactly 7 fields (counted per line, cheap); the numbers are then parsed
+    # in one C pass (`np.fromstring` with a separator), most of a large file's time otherwise.
+    counts = [len(line.split()) for line in body]
+    if any(c != 7 for c in counts):
+        number = next(i for i, c in enumerate(counts) if c != 7)
+        raise InvalidInputError(
+            f"match_file: line {number + 2} of {str(path)!r} has {counts[number]} fields, expected 7 "
+            f"(x1 y1 z1 x2 y2 z2 prior): {body[number]!r}"
+        )
+    with warnings.catch_warnings():
+        # On a field that is not a number it stops early (a DeprecationWarning, or a ValueError
+        # where warnings are errors); a short result sends us to the line-by-line message below.
+        warnings.simplefilter("ignore", DeprecationWarning)
         try:
-            rows[number - 2] = [float(field) for field in fields]
+            values = np.fromstring("\n".join(body), dtype=np.float64, sep=" ")
         except ValueError:
-            raise InvalidInputError(f"match_file: line {number} of {str(path)!r} is not numeric: {line!r}") from None
+            values = np.empty(0)
+    if values.size != 7 * count:
+        for number, line in enumerate(body, start=2):
+            try:
+                [float(field) for field in line.split()]
+            except ValueError:
+                raise InvalidInputError(f"match_file: line {number} of {str(path)!r} is not numeric: {line!r}") from None
+        raise InvalidInputError(f"match_file: {str(path)!r} could not be read as numbers")
+    rows = values.reshape(count, 7)
     bad = ~np.isfinite(rows)
     if bad.any():
         row = int(np.argmax(bad.any(axis=1)))

@@ -58,14 +58,14 @@ def load_sequence(folder: str | os.PathLike[str]) -> tuple[NDArray[np.float32], 
     folder = Path(folder)
     if not folder.is_dir():
         raise InvalidInputError(f"DIR: no such HPatches sequence folder {str(folder)!r}")
-    images = []
+    images: list[NDArray[np.float32]] = []
     for k in range(1, 7):
         path = next((folder / f"{k}{ext}" for ext in (".png", ".ppm", ".jpg") if (folder / f"{k}{ext}").is_file()), None)
         if path is None:
             raise InvalidInputError(f"DIR: {str(folder)!r} has no image {k} ({k}.png or {k}.ppm)")
         try:
-            with Image.open(path) as image:
-                images.append(np.asarray(image.convert("L"), dtype=np.float32))
+            with Image.open(path) as opened:
+                images.append(np.asarray(opened.convert("L"), dtype=np.float32))
         except OSError as error:
             raise InvalidInputError(f"DIR: {str(path)!r} is not a readable image: {error}") from error
     homographies = [np.eye(3)]

@@ -405,6 +405,11 @@ PROVENANCE = """## What the defaults were tuned on
 - Held out from every choice: the 9 pairs of 10-30% overlap of `7scenes-redkitchen` 600-999 (the 3DLoMatch split)
   and the structured-outlier sets.
 - `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
+- MVDesc (`descriptors` and `hpatches` rows): every model was trained on `7scenes-redkitchen` frames 0-599
+  only; its settings (support radius 0.12 m, the light tower, Adam 1e-3 for the CPU run, batch 128) were set
+  before any figure on frames 600-999 existed and were not changed after. A dry run of the descriptors suite
+  with the 400-step snapshot was looked at on frames 600-999; the only change it led to is in the HPatches
+  protocol (patch jitter, added because every descriptor scored above 0.99 without it), not in any model.
 """
 
 _SECTIONS: dict[str, Callable[[list[dict[str, Any]], Path], list[str]]] = {

@@ -18,37 +18,47 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Sequence
+from importlib import import_module
+from typing import Any, Callable, Sequence
 
 from rmbp_rs._core import EngineFailure, InvalidInputError
-from rmbp_rs.cli.demo import add_demo_command
-from rmbp_rs.cli.filter import add_filter_command
-from rmbp_rs.cli.fragments import add_fragments_command
-from rmbp_rs.cli.register import add_register_command
-from rmbp_rs.cli.train import add_train_command
 
 __all__ = ["main"]
 
 
-def _parser() -> argparse.ArgumentParser:
+def _adder(module: str, function: str) -> Callable[[Any], Any]:
+    def add(subparsers: Any) -> Any:
+        return getattr(import_module(module), function)(subparsers)
+
+    return add
+
+
+# Each command's module is imported only when its sub-parser is built, and `main` builds only
+# the command asked for: `rmbp filter FILE` never imports the harness, torch or Open3D.
+_COMMANDS: dict[str, Callable[[Any], Any]] = {
+    "demo": _adder("rmbp_rs.cli.demo", "add_demo_command"),
+    "filter": _adder("rmbp_rs.cli.filter", "add_filter_command"),
+    "register": _adder("rmbp_rs.cli.register", "add_register_command"),
+    "bench": _adder("rmbp_rs.bench.cli", "add_bench_command"),
+    "fragments": _adder("rmbp_rs.cli.fragments", "add_fragments_command"),
+    "train-mvdesc": _adder("rmbp_rs.cli.train", "add_train_command"),
+}
+
+
+def _parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The `rmbp` parser with every command, or with `only` that one (same arguments and help)."""
     parser = argparse.ArgumentParser(prog="rmbp", description="Point-cloud matching with RMBP (Zhou et al. 2018).")
     commands = parser.add_subparsers(dest="command", required=True)
-    add_demo_command(commands)
-    add_filter_command(commands)
-    add_register_command(commands)
-
-    from rmbp_rs.bench.cli import add_bench_command
-
-    add_bench_command(commands)
-    add_fragments_command(commands)
-    add_train_command(commands)
+    for name, add in _COMMANDS.items():
+        if only is None or name == only:
+            add(commands)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `rmbp` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = _parser().parse_args(argv)
+    args = _parser(argv[0] if argv and argv[0] in _COMMANDS else None).parse_args(argv)
     args.argv = argv
     try:
         return int(args.handler(args))
