@@ -97,3 +97,11 @@ def test_stress_demo_runs():
     # A smoke test of the command (the acceptance bar is tests/test_stress.py): measured 118 of 150.
     assert report["num_kept_true"] > 0.7 * report["num_true"]
     assert report["rotation_error_deg"] < 2.0 and report["translation_error"] < 0.05
+
+
+@pytest.mark.parametrize("command", ["demo", "filter", "register", "fragments", "bench", "train-mvdesc"])
+def test_every_command_loads_first_in_a_fresh_process(command):
+    # `main` imports only the command asked for; each must load on its own (no import cycle).
+    completed = subprocess.run([sys.executable, "-m", "rmbp_rs", command, "--help"], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    assert "usage: rmbp " + command in completed.stdout

@@ -23,7 +23,8 @@ register` command in `rmbp_rs.cli.register`; both are re-exported here, as befor
 Open3D is imported where it is used (inside the functions), so `import rmbp_rs` stays light.
 """
 
-from rmbp_rs.cli.register import add_register_command, run_register
+from typing import Any
+
 from rmbp_rs.formats import format_belief_match_file, read_3dmatch_log
 from rmbp_rs.pipeline.clouds import POINT_CLOUD_SUFFIXES, CloudLike, detect_keypoints, downsample, load_cloud
 from rmbp_rs.pipeline.config import (
@@ -51,6 +52,18 @@ from rmbp_rs.pipeline.refinement import refine
 from rmbp_rs.pipeline.registration import register
 from rmbp_rs.pipeline.results import FilterResult, RefineResult, RegistrationResult, SolveResult, inlier_mask
 from rmbp_rs.pipeline.solver import _other_basins, _runner_up, keypoint_fitness, solve
+
+
+
+def __getattr__(name: str) -> Any:
+    # The `rmbp register` command's functions, re-exported lazily: rmbp_rs.cli.register imports
+    # this package, so an eager import here would be circular when the command loads first.
+    if name in ("add_register_command", "run_register"):
+        from rmbp_rs.cli import register as command
+
+        return getattr(command, name)
+    raise AttributeError(f"module 'rmbp_rs.pipeline' has no attribute {name!r}")
+
 
 __all__ = [
     "CloudLike",
