@@ -284,6 +284,22 @@ def extract_patches(
     return _sample(pyramid, frame, centre, radius_px, angle, size)
 
 
+def _check_inputs(points: object, gray: object, depth: object, intrinsics: object, T_ref_camera: object) -> None:
+    """Clear errors, naming the argument, for the shapes `multiview_patches` needs."""
+    p, g, d = np.asarray(points), np.asarray(gray), np.asarray(depth)
+    K, T = np.asarray(intrinsics), np.asarray(T_ref_camera)
+    if p.ndim != 2 or p.shape[1] != 3 or not np.isfinite(p).all():
+        raise ValueError(f"points: expected a finite (K, 3) array, got shape {p.shape}")
+    if g.ndim != 3 or g.dtype != np.uint8:
+        raise ValueError(f"gray: expected (F, H, W) uint8 images, got shape {g.shape} dtype {g.dtype}")
+    if d.shape != g.shape:
+        raise ValueError(f"depth: expected the images' shape {g.shape}, got {d.shape}")
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0:
+        raise ValueError(f"intrinsics: expected a finite 3x3 K with a positive focal length, got shape {K.shape}")
+    if T.shape != (len(g), 4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_ref_camera: expected ({len(g)}, 4, 4) finite poses, one per image, got shape {T.shape}")
+
+
 def multiview_patches(
     points: NDArray[np.float64],
     gray: NDArray[np.uint8],
@@ -301,6 +317,7 @@ def multiview_patches(
     Rows whose point no frame sees are zeros with `num_distinct == 0`; the caller decides what to
     do with them (the pipeline reports how many).
     """
+    _check_inputs(points, gray, depth, intrinsics, T_ref_camera)
     seen = visibility(points, depth, intrinsics, T_ref_camera, settings)
     selection = choose_views(seen.visible, seen.rays, views, np.random.default_rng(seed))
     K = len(points)

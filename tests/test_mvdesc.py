@@ -202,3 +202,17 @@ def test_average_precision_and_hpatches_maps():
     assert perfect == {"verification_map": 1.0, "matching_map": 1.0, "retrieval_map": 1.0}
     chance = hpatches_maps(a, rng.normal(size=(200, 16)).astype(np.float32))
     assert chance["matching_map"] < 0.1 and chance["retrieval_map"] < 0.1
+
+
+def test_patch_inputs_are_checked_by_name():
+    gray, depth, K, T = _camera_scene()
+    with pytest.raises(ValueError, match="points"):
+        multiview_patches(np.zeros((4, 2)), gray, depth, K, T, views=3, size=32)
+    with pytest.raises(ValueError, match="points"):
+        multiview_patches(np.full((1, 3), np.nan), gray, depth, K, T, views=3, size=32)
+    with pytest.raises(ValueError, match="gray"):
+        multiview_patches(np.zeros((1, 3)), gray.astype(np.float32), depth, K, T, views=3, size=32)
+    with pytest.raises(ValueError, match="depth"):
+        multiview_patches(np.zeros((1, 3)), gray, depth[:, :10], K, T, views=3, size=32)
+    with pytest.raises(ValueError, match="T_ref_camera"):
+        multiview_patches(np.zeros((1, 3)), gray, depth, K, T[:2], views=3, size=32)
