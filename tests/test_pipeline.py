@@ -178,6 +178,14 @@ def test_user_supplied_keypoints_and_descriptors(default_result, kitchen):
     result = register(kitchen["source"], kitchen["target"], keypoints=tuple(keypoints), descriptors=tuple(descriptors))
     assert result.converged
     np.testing.assert_allclose(result.T_target_source, default_result.T_target_source, atol=1e-9)
+    # Several descriptor sets per side (a list of arrays): their matches are united. The same set
+    # twice unites to itself; nested lists of numbers are still one set.
+    twice = register(
+        kitchen["source"], kitchen["target"], keypoints=tuple(keypoints), descriptors=([descriptors[0]] * 2, [descriptors[1]] * 2)
+    )
+    np.testing.assert_array_equal(twice.putative_matches, result.putative_matches)
+    with pytest.raises(InvalidInputError, match="2 descriptor arrays for the source but 1"):
+        register(kitchen["source"], kitchen["target"], keypoints=tuple(keypoints), descriptors=([descriptors[0]] * 2, descriptors[1]))
 
 
 def test_a_custom_descriptor_extractor_plugs_in(kitchen):

@@ -325,9 +325,10 @@ def register(
 
 def _descriptor_sets(name: str, given: Any, rows: int) -> list[NDArray[np.float32]]:
     """`given` (one (K, D) array, or a list of them) as float32 arrays of `rows` rows each."""
-    arrays = list(given) if isinstance(given, (list, tuple)) else [given]
-    if not arrays:
-        raise InvalidInputError(f"{name}: expected a (K, D) array or a non-empty list of them, got an empty {type(given).__name__}")
+    # A list of 2-D arrays is several descriptor sets; anything else (an array, nested lists of
+    # numbers) is one.
+    several = isinstance(given, (list, tuple)) and len(given) > 0 and all(np.ndim(item) == 2 for item in given)
+    arrays = list(given) if several else [given]
     out = []
     for number, array in enumerate(arrays):
         label = name if len(arrays) == 1 else f"{name}[{number}]"
