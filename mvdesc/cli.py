@@ -75,6 +75,15 @@ def run_train(args: argparse.Namespace) -> int:
         print(f"error: --out: {existing!r} exists; pass --resume to continue its run, or choose another --out (nothing is overwritten)", file=sys.stderr)
         return 2
     try:
+        # Fail now, not after the first checkpoint interval, when --out cannot be written.
+        import tempfile
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=out.parent).close()
+    except OSError as error:
+        print(f"error: --out: cannot write in {str(out.parent)!r}: {error}", file=sys.stderr)
+        return 2
+    try:
         tower = args.tower if args.tower != "auto" else ("matchnet" if args.device == "cuda" else "light")
         spec = ModelSpec(dim=args.dim, tower=tower, fusion=args.fusion, views=args.views)  # type: ignore[arg-type]
         settings = TrainSettings(
@@ -88,5 +97,8 @@ def run_train(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
+        return 2
+    except OSError as error:  # e.g. --out in a folder that cannot be written
+        print(f"error: --out: cannot write {str(out)!r} or its checkpoint: {error}", file=sys.stderr)
         return 2
     return 0

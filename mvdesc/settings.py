@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 __all__ = ["TrainSettings"]
@@ -30,3 +31,19 @@ class TrainSettings:
     threads: int | None = None
     keep_at: tuple[int, ...] = ()
     """Steps at which a copy of the weights is kept as `OUT@STEP.pt` (equal-budget comparisons)."""
+
+    def __post_init__(self) -> None:
+        for name, low in (("steps", 1), ("batch", 2), ("epoch_steps", 1), ("checkpoint_every", 1), ("ref_stride", 1), ("points_per_ref", 1), ("min_views", 2)):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < low:
+                raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")
+        for name in ("lr", "weight_decay", "momentum", "lr_drop"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0 or (name == "lr" and value == 0):
+                raise ValueError(f"{name}: expected a finite number {'> 0' if name == 'lr' else '>= 0'}, got {value!r}")
+        if self.max_minutes is not None and not (math.isfinite(self.max_minutes) and self.max_minutes > 0):
+            raise ValueError(f"max_minutes: expected a positive number or None, got {self.max_minutes!r}")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise ValueError(f"threads: expected an int >= 1 or None, got {self.threads!r}")
+        if not 0 < self.validation_fraction < 1:
+            raise ValueError(f"validation_fraction: expected a number in (0, 1), got {self.validation_fraction!r}")

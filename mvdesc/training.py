@@ -223,8 +223,11 @@ def _validate(model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, tor
 
 
 def _atomic_save(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as error:
+        raise ValueError(f"out: cannot write {str(path)!r}: {error}") from error
     os.close(fd)
     try:
         torch.save(obj, tmp)
