@@ -9,10 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import rmbp_rs
+from rmbp_rs import RMBPConfig
 from rmbp_rs.cli import main
-from rmbp_rs.io import read_match_file, write_match_file
+from rmbp_rs.io import format_match_file, read_match_file, write_match_file
 from test_rmbp import room_matches
 
 
@@ -105,3 +108,61 @@ def test_every_command_loads_first_in_a_fresh_process(command):
     completed = subprocess.run([sys.executable, "-m", "rmbp_rs", command, "--help"], capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     assert "usage: rmbp " + command in completed.stdout
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(allow_nan=False, allow_infinity=False), min_size=7, max_size=7))
+def test_match_file_floats_are_python_repr_and_round_trip(row):
+    # The engine writes match files; each float must read as Python's repr writes it (what the
+    # Python writer did before) and read back to the same double.
+    values = np.array(row, dtype=np.float64)
+    text = format_match_file(values[None, 0:3], values[None, 3:6], values[None, 6:7])
+    assert text == f"1\n{row[0]!r} {row[1]!r} {row[2]!r}\t{row[3]!r} {row[4]!r} {row[5]!r}\t{row[6]!r}\n"
+
+
+def test_match_file_round_trip_is_exact(tmp_path):
+    rng = np.random.default_rng(3)
+    p, q = rng.normal(size=(50, 3)) * 10.0 ** rng.integers(-8, 8, size=(50, 1)), rng.normal(size=(50, 3))
+    values = rng.uniform(0, 1, 50)
+    write_match_file(tmp_path / "m.txt", p, q, values)
+    back = read_match_file(tmp_path / "m.txt")
+    assert np.array_equal(back.points_source, p) and np.array_equal(back.points_target, q) and np.array_equal(back.values, values)
+
+
+def test_match_file_errors_give_the_line_in_the_file(tmp_path):
+    path = tmp_path / "gaps.txt"
+    path.write_text("2\n\n0 0 0 1 1 1 0.5\n\n0 0 0 1 1\n")
+    with pytest.raises(rmbp_rs.InvalidInputError, match=r"gaps.txt.*line 5 has 5 fields"):
+        read_match_file(path)
+
+
+def test_filter_of_a_single_match_says_why(tmp_path, capsys):
+    path = tmp_path / "one.txt"
+    path.write_text("1\n0 0 0 1 1 1 0.5\n")
+    assert main(["filter", str(path), "-o", str(tmp_path / "out.txt")]) == 2
+    assert "at least 2" in capsys.readouterr().err
+
+
+def test_filter_matches_the_in_process_call(match_file, tmp_path):
+    # The command's own parse-filter-format path must keep what `rmbp_rs.rmbp` keeps on the same rows.
+    path, _ = match_file
+    for preset in ("rmbp_rs", "authors"):
+        out = tmp_path / f"{preset}.txt"
+        assert main(["filter", str(path), "-o", str(out), "--preset", preset]) == 0
+        rows = read_match_file(path)
+        config = RMBPConfig.authors() if preset == "authors" else RMBPConfig()
+        expected = rmbp_rs.rmbp(rows.points_source, rows.points_target, rows.values, config=config)
+        kept = read_match_file(out)
+        assert np.array_equal(kept.points_source, rows.points_source[expected.inliers])
+        assert np.array_equal(kept.values, expected.belief[expected.inliers])
+
+
+def test_filter_command_never_imports_numpy(match_file, tmp_path):
+    path, _ = match_file
+    code = (
+        "import sys; from rmbp_rs.cli import main; "
+        f"status = main(['filter', {str(path)!r}, '-o', {str(tmp_path / 'o.txt')!r}]); "
+        "assert 'numpy' not in sys.modules, 'numpy was imported'; sys.exit(status)"
+    )
+    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr

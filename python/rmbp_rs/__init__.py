@@ -2,25 +2,19 @@
 
 The engine (putative matching, RMBP, RANSAC) runs in Rust with the GIL released; `register` runs
 the whole pipeline (downsample, keypoints, descriptors, matches, filter, solve, refine). `import
-rmbp_rs` needs NumPy alone: Open3D and torch are imported where they are used.
+rmbp_rs` loads the extension alone; NumPy comes with the first engine name used, Open3D and torch
+where they are used.
 """
 
 from typing import TYPE_CHECKING, Any
 
 from rmbp_rs._core import EngineFailure, InvalidInputError, __version__
-from rmbp_rs._engine import (
-    PutativeMatches,
-    RansacResult,
-    RMBPResult,
-    putative_matches,
-    ransac,
-    rmbp,
-)
 from rmbp_rs.config import RansacConfig, RMBPConfig
-from rmbp_rs.io import read_match_file, write_match_file
 
 if TYPE_CHECKING:
+    from rmbp_rs._engine import PutativeMatches, RansacResult, RMBPResult, putative_matches, ransac, rmbp
     from rmbp_rs.fragments import Fragment, build_fragment, build_fragments, load_fragment, save_fragment
+    from rmbp_rs.io import read_match_file, write_match_file
     from rmbp_rs.pipeline import (
         DescriptorConfig,
         DownsampleConfig,
@@ -35,9 +29,11 @@ if TYPE_CHECKING:
     )
     from rmbp_rs.sequence import RGBDSequence
 
-# The pipeline, fragments and sequences load on first use (PEP 562): the engine alone (and the
-# `rmbp filter` command) needs no more than NumPy and the extension.
+# Everything that needs NumPy or more loads on first use (PEP 562): `rmbp filter` runs on the
+# extension alone, and NumPy's import (~0.1 s) was a third of that command's time.
 _LAZY = {
+    **dict.fromkeys(("PutativeMatches", "RansacResult", "RMBPResult", "putative_matches", "ransac", "rmbp"), "rmbp_rs._engine"),
+    **dict.fromkeys(("read_match_file", "write_match_file"), "rmbp_rs.io"),
     **dict.fromkeys(("Fragment", "build_fragment", "build_fragments", "load_fragment", "save_fragment"), "rmbp_rs.fragments"),
     **dict.fromkeys(
         ("DescriptorConfig", "DownsampleConfig", "FilterConfig", "KeypointConfig", "MatchConfig", "RefineConfig",

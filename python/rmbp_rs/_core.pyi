@@ -24,39 +24,11 @@ def rmbp(
     points_source: NDArray[np.float64],
     points_target: NDArray[np.float64],
     prior: NDArray[np.float64] | None,
-    *,
-    k: int | None,
-    l: int | None,
-    max_compatible: int,
-    max_incompatible: int,
-    lambda_: float | None,
-    max_iterations: int,
-    tolerance: float,
-    belief_threshold: float,
-    mutual_neighbors: bool,
-    cascade: bool,
-    cascade_min_matches: int,
-    cascade_k: int | None,
-    cascade_max_incompatible: int | None,
-    refine_rounds: int,
-    rigid_tolerance: float | None,
-    rigid_distance: float | None,
-    consensus_distance: float | None,
-    far_sample_rank: int,
-    far_exact_below: int,
+    options: dict[str, object],
 ) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
-def rmbp_authors(
-    points_source: NDArray[np.float64],
-    points_target: NDArray[np.float64],
-    prior: NDArray[np.float64] | None,
-    *,
-    k: int | None,
-    l: int | None,
-    max_compatible: int,
-    max_incompatible: int,
-    max_iterations: int,
-    belief_threshold: float,
-) -> tuple[NDArray[np.float64], NDArray[np.bool_], int, bool, int, int, float]: ...
+def filter_match_text(text: str, label: str, options: dict[str, object]) -> tuple[str, int, int, int, bool, int, int, float]: ...
+def parse_match_text(text: str, label: str) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]: ...
+def format_match_text(points_source: NDArray[np.float64], points_target: NDArray[np.float64], values: NDArray[np.float64]) -> str: ...
 def ransac(
     points_source: NDArray[np.float64],
     points_target: NDArray[np.float64],

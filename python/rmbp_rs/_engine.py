@@ -180,36 +180,7 @@ def rmbp(
     if config.l is not None and config.l >= count:
         raise InvalidInputError(f"RMBPConfig.l: expected l < number of matches {count}, got {config.l}")
     prior_array = None if prior is None else as_float_vector("prior", prior, length=count, low=0.0, high=1.0)
-    # What both algorithms take; the authors' takes nothing else.
-    shared = dict(
-        k=config.k,
-        l=config.l,
-        max_compatible=config.max_compatible,
-        max_incompatible=config.max_incompatible,
-        max_iterations=config.max_iterations,
-        belief_threshold=config.belief_threshold,
-    )
-    if config.algorithm == "authors":
-        return RMBPResult(*_core.rmbp_authors(source, target, prior_array, **shared))
-    outcome = _core.rmbp(
-        source,
-        target,
-        prior_array,
-        **shared,
-        lambda_=config.lambda_,
-        tolerance=config.tolerance,
-        mutual_neighbors=config.mutual_neighbors,
-        cascade=config.cascade,
-        cascade_min_matches=config.cascade_min_matches,
-        cascade_k=config.cascade_k,
-        cascade_max_incompatible=config.cascade_max_incompatible,
-        refine_rounds=config.refine_rounds,
-        rigid_tolerance=config.rigid_tolerance,
-        rigid_distance=config.rigid_distance,
-        consensus_distance=config.consensus_distance,
-        far_sample_rank=config.far_sample_rank,
-        far_exact_below=config.far_exact_below,
-    )
+    outcome = _core.rmbp(source, target, prior_array, config._engine_options())
     return RMBPResult(*outcome)
 
 

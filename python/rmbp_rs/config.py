@@ -7,7 +7,7 @@ silent; `None` means "derived from the number of matches N" as documented per fi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 from rmbp_rs._core import InvalidInputError
 
@@ -141,6 +141,11 @@ class RMBPConfig:
         Only `k`, `l`, the caps, `max_iterations` and `belief_threshold` apply to it."""
         return cls(k=None, l=None, max_compatible=10, max_incompatible=50, max_iterations=20, belief_threshold=0.45,
                    cascade=False, refine_rounds=0, rigid_tolerance=None, algorithm="authors")
+
+    def _engine_options(self) -> dict[str, object]:
+        """Every field by name: what the engine's `rmbp` and `filter_match_text` read (the
+        binding's `RmbpOptions` takes the same names)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     def __post_init__(self) -> None:
         owner = "RMBPConfig"

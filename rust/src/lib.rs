@@ -9,7 +9,8 @@
 //! * [`bp`]: loopy belief propagation on that graph (paper section 4.2);
 //! * [`rmbp`]: the filter that ties graph and belief propagation together;
 //! * [`authors`]: the authors' published RMBP, step by step, for users who need that method;
-//! * [`ransac`]: a rigid transform from the kept matches (3-point RANSAC + Kabsch refit).
+//! * [`ransac`]: a rigid transform from the kept matches (3-point RANSAC + Kabsch refit);
+//! * [`match_file`]: the authors' match-file format, read and written.
 //!
 //! No module here depends on PyO3; the one binding file is `python.rs`, built only with the
 //! `python` feature (maturin turns it on).
@@ -19,6 +20,7 @@ pub mod authors;
 pub mod bp;
 pub mod error;
 pub mod graph;
+pub mod match_file;
 pub mod matching;
 pub mod neighbors;
 mod profile;

@@ -15,6 +15,7 @@ use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::authors::{self, AuthorsConfig};
+use crate::match_file;
 use crate::matching::{self, MatchOptions};
 use crate::ransac::{self, RansacConfig};
 use crate::rmbp::{self, RmbpConfig};
@@ -146,18 +147,12 @@ fn py_putative_matches<'py>(
     Ok((pairs, matches.distances.into_pyarray(py)))
 }
 
-/// RMBP on matches `points_source[i] <-> points_target[i]`. Returns
-/// `(belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda)`.
-#[pyfunction]
-#[pyo3(name = "rmbp", signature = (points_source, points_target, prior, *, k, l, max_compatible, max_incompatible,
-    lambda_, max_iterations, tolerance, belief_threshold, mutual_neighbors, cascade, cascade_min_matches,
-    cascade_k, cascade_max_incompatible, refine_rounds, rigid_tolerance, rigid_distance, consensus_distance, far_sample_rank, far_exact_below))]
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
-fn py_rmbp<'py>(
-    py: Python<'py>,
-    points_source: PyReadonlyArray2<'py, f64>,
-    points_target: PyReadonlyArray2<'py, f64>,
-    prior: Option<PyReadonlyArray1<'py, f64>>,
+/// Every option of `RMBPConfig`, read from the dict `RMBPConfig._engine_options()` gives (one
+/// place that knows the field names on each side, for both the array and the match-file entry).
+#[derive(FromPyObject)]
+#[pyo3(from_item_all)]
+struct RmbpOptions {
+    algorithm: String,
     k: Option<usize>,
     l: Option<usize>,
     max_compatible: usize,
@@ -177,40 +172,78 @@ fn py_rmbp<'py>(
     consensus_distance: Option<f64>,
     far_sample_rank: usize,
     far_exact_below: usize,
+}
+
+/// The filter the options ask for, ready to run without the GIL.
+enum Filter {
+    Ours(RmbpConfig),
+    Authors(AuthorsConfig),
+}
+
+impl Filter {
+    fn from_options(o: RmbpOptions) -> PyResult<Filter> {
+        match o.algorithm.as_str() {
+            "authors" => Ok(Filter::Authors(AuthorsConfig {
+                k: o.k,
+                l: o.l,
+                max_compatible: o.max_compatible,
+                max_incompatible: o.max_incompatible,
+                iterations: o.max_iterations,
+                belief_threshold: o.belief_threshold,
+            })),
+            "rmbp_rs" => Ok(Filter::Ours(RmbpConfig {
+                k: o.k,
+                l: o.l,
+                max_compatible: o.max_compatible,
+                max_incompatible: o.max_incompatible,
+                lambda: o.lambda_,
+                max_iterations: o.max_iterations,
+                tolerance: o.tolerance,
+                belief_threshold: o.belief_threshold,
+                mutual_neighbors: o.mutual_neighbors,
+                cascade: o.cascade,
+                cascade_min_matches: o.cascade_min_matches,
+                cascade_k: o.cascade_k,
+                cascade_max_incompatible: o.cascade_max_incompatible,
+                refine_rounds: o.refine_rounds,
+                rigid_tolerance: o.rigid_tolerance,
+                rigid_distance: o.rigid_distance,
+                consensus_distance: o.consensus_distance,
+                far_sample_rank: o.far_sample_rank,
+                far_exact_below: o.far_exact_below,
+            })),
+            other => Err(InvalidInputError::new_err(format!(
+                "RMBPConfig.algorithm: expected 'rmbp_rs' or 'authors', got {other:?}"
+            ))),
+        }
+    }
+
+    fn run(&self, source: &[Point3], target: &[Point3], prior: Option<&[f64]>) -> Result<rmbp::RmbpResult, EngineError> {
+        match self {
+            Filter::Ours(config) => rmbp::rmbp(source, target, prior, config),
+            Filter::Authors(config) => authors::authors_rmbp(source, target, prior, config),
+        }
+    }
+}
+
+/// RMBP on matches `points_source[i] <-> points_target[i]` (this library's filter or the
+/// authors', as `options["algorithm"]` says). Returns
+/// `(belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda)`.
+#[pyfunction]
+#[pyo3(name = "rmbp", signature = (points_source, points_target, prior, options))]
+fn py_rmbp<'py>(
+    py: Python<'py>,
+    points_source: PyReadonlyArray2<'py, f64>,
+    points_target: PyReadonlyArray2<'py, f64>,
+    prior: Option<PyReadonlyArray1<'py, f64>>,
+    options: RmbpOptions,
 ) -> PyResult<RmbpOutput<'py>> {
+    let filter = Filter::from_options(options)?;
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
-    let config = RmbpConfig {
-        k,
-        l,
-        max_compatible,
-        max_incompatible,
-        lambda: lambda_,
-        max_iterations,
-        tolerance,
-        belief_threshold,
-        mutual_neighbors,
-        cascade,
-        cascade_min_matches,
-        cascade_k,
-        cascade_max_incompatible,
-        refine_rounds,
-        rigid_tolerance,
-        rigid_distance,
-        consensus_distance,
-        far_sample_rank,
-        far_exact_below,
-    };
-    let result = call_engine(py, move || rmbp::rmbp(&source, &target, prior.as_deref(), &config))?;
-    Ok(rmbp_output(py, result))
-}
-
-/// The tuple both RMBP bindings return.
-type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
-
-fn rmbp_output(py: Python<'_>, result: rmbp::RmbpResult) -> RmbpOutput<'_> {
-    (
+    let result = call_engine(py, move || filter.run(&source, &target, prior.as_deref()))?;
+    Ok((
         result.belief.into_pyarray(py),
         result.inliers.into_pyarray(py),
         result.iterations,
@@ -218,31 +251,100 @@ fn rmbp_output(py: Python<'_>, result: rmbp::RmbpResult) -> RmbpOutput<'_> {
         result.num_compatible,
         result.num_incompatible,
         result.lambda,
-    )
+    ))
 }
 
-/// The authors' RMBP ([`crate::authors`]). Returns the same tuple as `rmbp`.
+/// The tuple `rmbp` returns.
+type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
+
+/// `rmbp filter` without NumPy: parses a match file's `text` (values are the priors), runs the
+/// filter and formats the kept matches with their beliefs as a match file. `label` names the
+/// file in error messages. Returns `(kept_text, num_matches, num_kept, iterations, converged,
+/// num_compatible, num_incompatible, lambda)`.
 #[pyfunction]
-#[pyo3(name = "rmbp_authors", signature = (points_source, points_target, prior, *, k, l, max_compatible, max_incompatible, max_iterations, belief_threshold))]
-#[allow(clippy::too_many_arguments, clippy::type_complexity)]
-fn py_rmbp_authors<'py>(
+#[pyo3(name = "filter_match_text", signature = (text, label, options))]
+#[allow(clippy::type_complexity)]
+fn py_filter_match_text(
+    py: Python<'_>,
+    text: String,
+    label: String,
+    options: RmbpOptions,
+) -> PyResult<(String, usize, usize, usize, bool, usize, usize, f64)> {
+    let filter = Filter::from_options(options)?;
+    let rows = py
+        .detach(|| match_file::parse_match_text(&text))
+        .map_err(|error| InvalidInputError::new_err(format!("match_file: {label}: {error}")))?;
+    if rows.values.len() < 2 {
+        return Err(InvalidInputError::new_err(format!(
+            "match_file: {label}: holds {} match(es), RMBP needs at least 2",
+            rows.values.len()
+        )));
+    }
+    // The engine names the column at fault (`prior`, `points_source`); say which file it is in.
+    let in_file = |error: PyErr| match error.is_instance_of::<InvalidInputError>(py) {
+        true => InvalidInputError::new_err(format!("match_file: {label}: {}", error.value(py))),
+        false => error,
+    };
+    let (result, kept_text) = call_engine(py, move || {
+        let result = filter.run(&rows.points_source, &rows.points_target, Some(&rows.values))?;
+        let kept: Vec<usize> = (0..rows.values.len()).filter(|&i| result.inliers[i]).collect();
+        let pick = |points: &[Point3]| kept.iter().map(|&i| points[i]).collect::<Vec<_>>();
+        let beliefs: Vec<f64> = kept.iter().map(|&i| result.belief[i]).collect();
+        let kept_text = match_file::format_match_text(&pick(&rows.points_source), &pick(&rows.points_target), &beliefs);
+        Ok((result, kept_text))
+    })
+    .map_err(in_file)?;
+    let num_kept = result.inliers.iter().filter(|&&kept| kept).count();
+    Ok((
+        kept_text,
+        result.inliers.len(),
+        num_kept,
+        result.iterations,
+        result.converged,
+        result.num_compatible,
+        result.num_incompatible,
+        result.lambda,
+    ))
+}
+
+/// Parses a match file's `text` into `(points_source (N, 3), points_target (N, 3), values (N,))`;
+/// `label` names the file in error messages.
+#[pyfunction]
+#[pyo3(name = "parse_match_text", signature = (text, label))]
+#[allow(clippy::type_complexity)]
+fn py_parse_match_text<'py>(
+    py: Python<'py>,
+    text: String,
+    label: String,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let rows = py
+        .detach(|| match_file::parse_match_text(&text))
+        .map_err(|error| InvalidInputError::new_err(format!("match_file: {label}: {error}")))?;
+    let to_array = |points: Vec<Point3>| {
+        let count = points.len();
+        Array2::from_shape_vec((count, 3), points.into_iter().flatten().collect())
+            .map_err(|e| EngineFailure::new_err(format!("internal error: {e}")))
+            .map(|array| array.into_pyarray(py))
+    };
+    Ok((to_array(rows.points_source)?, to_array(rows.points_target)?, rows.values.into_pyarray(py)))
+}
+
+/// The match-file text of the rows (Python-`repr` floats, so a round trip is exact).
+#[pyfunction]
+#[pyo3(name = "format_match_text", signature = (points_source, points_target, values))]
+fn py_format_match_text<'py>(
     py: Python<'py>,
     points_source: PyReadonlyArray2<'py, f64>,
     points_target: PyReadonlyArray2<'py, f64>,
-    prior: Option<PyReadonlyArray1<'py, f64>>,
-    k: Option<usize>,
-    l: Option<usize>,
-    max_compatible: usize,
-    max_incompatible: usize,
-    max_iterations: usize,
-    belief_threshold: f64,
-) -> PyResult<RmbpOutput<'py>> {
+    values: PyReadonlyArray1<'py, f64>,
+) -> PyResult<String> {
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
-    let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
-    let config = AuthorsConfig { k, l, max_compatible, max_incompatible, iterations: max_iterations, belief_threshold };
-    let result = call_engine(py, move || authors::authors_rmbp(&source, &target, prior.as_deref(), &config))?;
-    Ok(rmbp_output(py, result))
+    let values: Vec<f64> = values.as_array().iter().copied().collect();
+    if target.len() != source.len() || values.len() != source.len() {
+        return Err(shape_err(py, "values", &format!("{} rows like points_source", source.len()), &[target.len(), values.len()]));
+    }
+    Ok(py.detach(|| match_file::format_match_text(&source, &target, &values)))
 }
 
 /// RANSAC for `T_target_source`. Returns `(T_target_source (4, 4), inliers, iterations, fitness,
@@ -319,7 +421,9 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(py_putative_matches, m)?)?;
     m.add_function(wrap_pyfunction!(py_rmbp, m)?)?;
-    m.add_function(wrap_pyfunction!(py_rmbp_authors, m)?)?;
+    m.add_function(wrap_pyfunction!(py_filter_match_text, m)?)?;
+    m.add_function(wrap_pyfunction!(py_parse_match_text, m)?)?;
+    m.add_function(wrap_pyfunction!(py_format_match_text, m)?)?;
     m.add_function(wrap_pyfunction!(py_ransac, m)?)?;
     m.add_function(wrap_pyfunction!(num_threads, m)?)?;
     Ok(())

@@ -3,6 +3,10 @@
 It reads the authors' match-file format (first line N, then `x1 y1 z1 x2 y2 z2 prior`), runs RMBP
 and writes the kept matches in the same format with the belief as last column, as the authors'
 program does, so their users can switch with no conversion.
+
+The command never imports NumPy: the engine parses the file, filters and formats the kept
+matches in one call (`_core.filter_match_text`), so start-up and file I/O stay small beside the
+filter itself (benchmark `rmbp-filter-cli` of the harness's speed suite).
 """
 
 from __future__ import annotations
@@ -15,12 +19,10 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from rmbp_rs import _core
 from rmbp_rs._core import InvalidInputError
-from rmbp_rs._engine import rmbp
+from rmbp_rs._files import read_text, write_atomically
 from rmbp_rs.config import RMBPConfig
-from rmbp_rs.io import format_match_file, read_match_file, write_match_file
 
 __all__ = ["add_filter_command"]
 
@@ -74,33 +76,28 @@ def _filter(args: argparse.Namespace) -> int:
         if args.preset == "authors":
             raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
         config = replace(config, consensus_distance=args.consensus)
-    matches = read_match_file(args.match_file)
+    text = read_text(args.match_file, "match_file")
     start = time.perf_counter()
-    result = rmbp(matches.points_source, matches.points_target, matches.values, config=config)
+    kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_ = (
+        _core.filter_match_text(text, repr(str(args.match_file)), config._engine_options())
+    )
     seconds = time.perf_counter() - start
-    kept = result.inliers
     if args.output == "-":
-        sys.stdout.write(format_match_file(matches.points_source[kept], matches.points_target[kept], result.belief[kept]))
+        sys.stdout.write(kept_text)
         output = "-"
     else:
         output = args.output if args.output is not None else f"{args.match_file}.rmbp.txt"
-        write_match_file(
-            output,
-            matches.points_source[kept],
-            matches.points_target[kept],
-            result.belief[kept],
-            protect=(args.match_file,),
-        )
+        write_atomically(output, kept_text, protect=(args.match_file,))
     summary = {
         "match_file": str(args.match_file),
         "output": str(output),
-        "num_matches": int(len(kept)),
-        "num_kept": int(np.count_nonzero(kept)),
-        "num_compatible": result.num_compatible,
-        "num_incompatible": result.num_incompatible,
-        "iterations": result.iterations,
-        "converged": result.converged,
-        "lambda": result.lambda_,
+        "num_matches": num_matches,
+        "num_kept": num_kept,
+        "num_compatible": num_compatible,
+        "num_incompatible": num_incompatible,
+        "iterations": iterations,
+        "converged": converged,
+        "lambda": lambda_,
         "belief_threshold": config.belief_threshold,
         "rigid_tolerance": config.rigid_tolerance,
         "rigid_distance": config.rigid_distance,
