@@ -68,7 +68,7 @@ def test_other_basins_is_the_rms_displacement(rng):
         np.testing.assert_array_equal(_other_basins(hypotheses, 2, keypoints, distance), rms > distance)
 
 
-@pytest.mark.parametrize("value", [-0.1, 1.0, 2, True, "0.3"])
+@pytest.mark.parametrize("value", [-0.1, 1.01, 2, True, "0.3"])
 def test_min_margin_is_validated(value):
     with pytest.raises(InvalidInputError, match="min_margin"):
         SolveConfig(min_margin=value)
@@ -107,7 +107,7 @@ def test_runner_up_is_the_best_fitting_pose_of_another_basin(demo_pair):
 
 def test_margin_below_min_margin_is_an_honest_failure(demo_pair):
     src, ref, _ = demo_pair
-    result = rmbp_rs.register(src, ref)
+    result = rmbp_rs.register(src, ref, config=rmbp_rs.RegistrationConfig(solve=SolveConfig(min_margin=None)))
     assert result.converged and result.margin is not None
     # With min_margin above the measured margin (capped at 0.999: a margin of 1 means no rival
     # at all) the same pose is reported as a failure only when a rival exists.
@@ -121,7 +121,8 @@ def test_margin_below_min_margin_is_an_honest_failure(demo_pair):
 def test_a_clear_pair_passes_the_margin_test(demo_pair):
     src, ref, _ = demo_pair
     result = rmbp_rs.register(src, ref)
-    assert result.converged and result.margin is not None and result.margin >= 0.3
+    assert SolveConfig().min_margin == 0.5
+    assert result.converged and result.margin is not None and result.margin >= 0.5
 
 
 def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):

@@ -114,9 +114,11 @@ class Estimate:
     extra: dict[str, Any] = field(default_factory=dict)
 
 
-def _ours(filter_method: str = "rmbp", solver: str = "ransac", strict: bool = False, rigid_factor: float | None | str = "default") -> Callable[[PreparedPair], Estimate]:
+def _ours(
+    filter_method: str = "rmbp", solver: str = "ransac", min_margin: float | None | str = "default", rigid_factor: float | None | str = "default"
+) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
-        from rmbp_rs.pipeline import STRICT_MIN_MARGIN, FilterConfig, RegistrationConfig, SolveConfig, register
+        from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
 
         filter_config = FilterConfig(method=filter_method)  # type: ignore[arg-type]
         if rigid_factor != "default":
@@ -124,7 +126,7 @@ def _ours(filter_method: str = "rmbp", solver: str = "ransac", strict: bool = Fa
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=filter_config,
-            solve=SolveConfig(method=solver, min_margin=STRICT_MIN_MARGIN if strict else None),  # type: ignore[arg-type]
+            solve=SolveConfig(method=solver, **({} if min_margin == "default" else {"min_margin": min_margin})),  # type: ignore[arg-type]
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
         result = register(*kp, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
@@ -204,7 +206,9 @@ def _kiss_matcher(pair: PreparedPair) -> Estimate:
 # name -> (runner, package it needs or None)
 REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | None]] = {
     "ours": (_ours(), None),
-    "ours-strict": (_ours(strict=True), None),
+    # The verdict's margin test: off (the default before issue 10's last round), and at 0.3.
+    "ours-no-margin": (_ours(min_margin=None), None),
+    "ours-margin-0.3": (_ours(min_margin=0.3), None),
     "ours-relative": (_ours(rigid_factor=None), None),
     "ours-absolute": (_ours(rigid_factor=1.5), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),

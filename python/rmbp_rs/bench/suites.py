@@ -280,6 +280,13 @@ def _outliers(task: dict[str, Any], row: dict[str, Any]) -> None:
         write_atomically(folder / f"{stem}.labels.txt", "".join("1\n" if t else "0\n" for t in is_true))
         write_atomically(folder / f"{stem}.gt.txt", "\n".join(" ".join(f"{v!r}" for v in r) for r in T_truth.tolist()) + "\n")
     distance = float(spec.get("distance", LABEL_DISTANCE))
+    # Outliers that land within the label distance of their true position are wrong by
+    # construction but right by the 0.1 m test the other suites label with: no geometric method
+    # at that tolerance can tell them from the true matches, whose real residuals reach 0.1 m too.
+    # The IP of keeping every true match and exactly those outliers is the ceiling reported beside.
+    residual = np.linalg.norm(transform_points(T_truth, p) - q, axis=1)
+    within = int(np.count_nonzero(~is_true & (residual < distance)))
+    row.update(outliers_within_distance=within, inlier_precision_ceiling=float(is_true.sum() / (is_true.sum() + within)))
     run, _ = CORRESPONDENCE_METHODS[task["method"]]
     outcome = run(p, q, distance, None)
     quality = match_quality(outcome.kept, is_true)

@@ -6,7 +6,7 @@ Every step is a public function configured by its own frozen dataclass; `Registr
 nests one per stage. Where each part lives:
 
     config.py       every stage's config, with every default and unit (DownsampleConfig ...
-                    RegistrationConfig, STRICT_MIN_MARGIN)
+                    RegistrationConfig, DEFAULT_MIN_MARGIN)
     clouds.py       load_cloud, downsample, detect_keypoints
     descriptors.py  the DescriptorExtractor protocol, FPFH, the registry of descriptor kinds
                     (register_descriptor), compute_descriptors / compute_descriptor_sets
@@ -28,7 +28,7 @@ from typing import Any
 from rmbp_rs.formats import format_belief_match_file, read_3dmatch_log
 from rmbp_rs.pipeline.clouds import POINT_CLOUD_SUFFIXES, CloudLike, detect_keypoints, downsample, load_cloud
 from rmbp_rs.pipeline.config import (
-    STRICT_MIN_MARGIN,
+    DEFAULT_MIN_MARGIN,
     DescriptorConfig,
     DownsampleConfig,
     FilterConfig,
@@ -81,7 +81,7 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationResult",
     "SolveConfig",
-    "STRICT_MIN_MARGIN",
+    "DEFAULT_MIN_MARGIN",
     "SolveResult",
     "add_register_command",
     "compute_descriptor_sets",
