@@ -609,8 +609,22 @@ fn far_sample(positions: &[Point3], l: usize, q: usize, seed: u64) -> (Vec<u32>,
 /// tree with 8-point leaves; with full leaves of `LEAF` points and a branch-free leaf scan the tree is as fast
 /// or faster on every input measured, so the grid was removed.)
 pub fn neighborhoods(positions: &[Point3], k: usize, l: usize, method: FarMethod) -> (KnnLists, FarThresholds) {
+    let t0 = std::time::Instant::now();
     let tree = SiteTree::new(positions);
-    (knn_lists(&tree, k), far_thresholds(&tree, l, method))
+    let t_tree = t0.elapsed();
+    let knn = knn_lists(&tree, k);
+    let t_knn = t0.elapsed();
+    let far = far_thresholds(&tree, l, method);
+    if crate::profile::profiling() {
+        eprintln!(
+            "   neighborhoods n={}: tree {:.2} ms, knn {:.2} ms, far {:.2} ms",
+            positions.len(),
+            t_tree.as_secs_f64() * 1e3,
+            (t_knn - t_tree).as_secs_f64() * 1e3,
+            (t0.elapsed() - t_knn).as_secs_f64() * 1e3
+        );
+    }
+    (knn, far)
 }
 
 #[cfg(test)]

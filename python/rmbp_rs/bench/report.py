@@ -169,19 +169,7 @@ def _registration(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
     return lines
 
 
-def _correspondences(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
-    lines = [
-        "## Correspondences (filter quality on real correspondence sets)",
-        "",
-        "Inputs: the mutual FPFH matches of every registration pair, labelled true within 0.1 m under the "
-        "ground truth, and any `--corr/--gt` files. IP / IR / F1 of each method's kept set (a method that keeps "
-        "nothing counts IP 0); success (RE < 15 deg and TE < 0.3 m) after that method's own solve: the engine's "
-        "RANSAC on the kept matches for the filters, the method's own pose for the solvers (whose kept set is that "
-        "pose's inliers).",
-        "",
-    ]
-    ok = [r for r in rows if not r.get("error")]
-    methods = _ordered_methods(rows)
+def _correspondence_table(ok: list[dict[str, Any]], methods: list[str]) -> list[str]:
     table = []
     for method in methods:
         mine = [r for r in ok if r["method"] == method]
@@ -201,7 +189,29 @@ def _correspondences(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
                 sum(r["seconds"] or 0.0 for r in mine),
             ]
         )
-    lines += _table(["method", "sets", "median kept", "median IP", "median IR", "median F1", "success", "median RE deg (succ.)", "median s", "total s"], table)
+    return _table(["method", "sets", "median kept", "median IP", "median IR", "median F1", "success", "median RE deg (succ.)", "median s", "total s"], table)
+
+
+def _correspondences(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    lines = [
+        "## Correspondences (filter quality on real correspondence sets)",
+        "",
+        "Inputs: the mutual FPFH matches of every registration pair, labelled true within 0.1 m under the "
+        "ground truth, and any `--corr/--gt` files. IP / IR / F1 of each method's kept set (a method that keeps "
+        "nothing counts IP 0); success (RE < 15 deg and TE < 0.3 m) after that method's own solve: the engine's "
+        "RANSAC on the kept matches for the filters, the method's own pose for the solvers (whose kept set is that "
+        "pose's inliers).",
+        "",
+    ]
+    ok = [r for r in rows if not r.get("error")]
+    methods = _ordered_methods(rows)
+    lines += _correspondence_table(ok, methods)
+    # Issue 10 states its correspondence targets on the sets with at least 10 true matches (the sets
+    # with fewer say little about a filter's precision); both readings are shown.
+    enough = [r for r in ok if round(r["input_inlier_ratio"] * r["num_input"]) >= 10]
+    if enough and len(enough) < len(ok):
+        lines += ["Sets with at least 10 true matches (issue 10's protocol):", ""]
+        lines += _correspondence_table(enough, methods)
     files = sorted({r["case"] for r in ok if str(r["case"]).startswith("file:")})
     for case in files:
         lines += [f"### {case}", ""]
