@@ -5,7 +5,7 @@ replace the user's inputs and give the new file the usual permissions."""
 from __future__ import annotations
 
 import os
-import tempfile
+import time
 from pathlib import Path
 
 from rmbp_rs._core import InvalidInputError
@@ -44,12 +44,24 @@ def write_atomically(path: str | os.PathLike[str], text: str, *, protect: tuple[
     directory = target.parent
     if not directory.is_dir():
         raise InvalidInputError(f"output: directory {str(directory)!r} does not exist")
-    handle, temporary = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    handle, temporary = _create_beside(target)
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as stream:
             stream.write(text)
-        publish_mode(temporary)
         os.replace(temporary, target)
     except BaseException:
         Path(temporary).unlink(missing_ok=True)
         raise
+
+
+def _create_beside(target: Path) -> tuple[int, Path]:
+    """A new temporary file next to `target`, opened exclusively for writing and created 0666 less
+    the umask like any new file. Not `tempfile`: its import (with `shutil`) took about 7 ms, a
+    fifteenth of `rmbp filter`'s start-up."""
+    for attempt in range(100):
+        temporary = target.with_name(f".{target.name}.{os.getpid()}.{time.monotonic_ns()}.{attempt}.tmp")
+        try:
+            return os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), temporary
+        except FileExistsError:
+            continue
+    raise InvalidInputError(f"output: cannot create a temporary file beside {str(target)!r}")

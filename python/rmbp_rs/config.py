@@ -143,7 +143,7 @@ class RMBPConfig:
                    cascade=False, refine_rounds=0, rigid_tolerance=None, algorithm="authors")
 
     def _engine_options(self) -> dict[str, object]:
-        """Every field by name: what the engine's `rmbp` and `filter_match_text` read (the
+        """Every field by name: what the engine's `rmbp` and `filter_match_file` read (the
         binding's `RmbpOptions` takes the same names)."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 

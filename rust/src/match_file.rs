@@ -6,6 +6,8 @@
 //! matched target point and a per-match value (the prior on input, the belief on output). Any
 //! whitespace separates fields; blank lines are ignored.
 
+use rayon::prelude::*;
+
 use crate::Point3;
 
 /// The rows of a match file.
@@ -82,34 +84,40 @@ pub fn parse_match_text(text: &str) -> Result<MatchRows, MatchFileError> {
     if body.len() != count {
         return Err(MatchFileError::Count { count, lines: body.len() });
     }
+    // Lines are parsed in parallel (number parsing is nearly all of the time); the first bad line
+    // in file order is the one reported, whatever the thread timing.
+    let parsed: Vec<Result<[f64; 7], MatchFileError>> = body.par_iter().with_min_len(1024).map(|&(index, line)| parse_line(index + 1, line)).collect();
     let mut rows = MatchRows {
         points_source: Vec::with_capacity(count),
         points_target: Vec::with_capacity(count),
         values: Vec::with_capacity(count),
     };
-    let mut fields = [0.0f64; 7];
-    for &(index, line) in &body {
-        let number = index + 1;
-        let mut filled = 0;
-        for field in line.split_whitespace() {
-            if filled < 7 {
-                fields[filled] = field
-                    .parse::<f64>()
-                    .map_err(|_| MatchFileError::NotNumeric { line: number, text: line.to_string() })?;
-            }
-            filled += 1;
-        }
-        if filled != 7 {
-            return Err(MatchFileError::Fields { line: number, fields: filled, text: line.to_string() });
-        }
-        if fields.iter().any(|v| !v.is_finite()) {
-            return Err(MatchFileError::NonFinite { line: number, text: line.to_string() });
-        }
+    for row in parsed {
+        let fields = row?;
         rows.points_source.push([fields[0], fields[1], fields[2]]);
         rows.points_target.push([fields[3], fields[4], fields[5]]);
         rows.values.push(fields[6]);
     }
     Ok(rows)
+}
+
+/// One match line (`number`: its 1-based line number in the file).
+fn parse_line(number: usize, line: &str) -> Result<[f64; 7], MatchFileError> {
+    let mut fields = [0.0f64; 7];
+    let mut filled = 0;
+    for field in line.split_whitespace() {
+        if filled < 7 {
+            fields[filled] = field.parse::<f64>().map_err(|_| MatchFileError::NotNumeric { line: number, text: line.to_string() })?;
+        }
+        filled += 1;
+    }
+    if filled != 7 {
+        return Err(MatchFileError::Fields { line: number, fields: filled, text: line.to_string() });
+    }
+    if fields.iter().any(|v| !v.is_finite()) {
+        return Err(MatchFileError::NonFinite { line: number, text: line.to_string() });
+    }
+    Ok(fields)
 }
 
 /// The match-file text of `values.len()` matches: the first line N, then

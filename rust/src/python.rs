@@ -257,22 +257,29 @@ fn py_rmbp<'py>(
 /// The tuple `rmbp` returns.
 type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
 
-/// `rmbp filter` without NumPy: parses a match file's `text` (values are the priors), runs the
-/// filter and formats the kept matches with their beliefs as a match file. `label` names the
-/// file in error messages. Returns `(kept_text, num_matches, num_kept, iterations, converged,
-/// num_compatible, num_incompatible, lambda)`.
+/// `rmbp filter` without NumPy: reads and parses the match file at `path` (values are the
+/// priors), runs the filter and formats the kept matches with their beliefs as a match file.
+/// `label` names the file in error messages. Returns `(kept_text, num_matches, num_kept,
+/// iterations, converged, num_compatible, num_incompatible, lambda)`.
 #[pyfunction]
-#[pyo3(name = "filter_match_text", signature = (text, label, options))]
+#[pyo3(name = "filter_match_file", signature = (path, label, options))]
 #[allow(clippy::type_complexity)]
-fn py_filter_match_text(
+fn py_filter_match_file(
     py: Python<'_>,
-    text: String,
+    path: std::path::PathBuf,
     label: String,
     options: RmbpOptions,
 ) -> PyResult<(String, usize, usize, usize, bool, usize, usize, f64)> {
     let filter = Filter::from_options(options)?;
+    let text = std::fs::read_to_string(&path).map_err(|error| {
+        InvalidInputError::new_err(match error.kind() {
+            std::io::ErrorKind::NotFound => format!("match_file: no such file {label}"),
+            std::io::ErrorKind::InvalidData => format!("match_file: cannot read {label} (not UTF-8 text)"),
+            _ => format!("match_file: cannot read {label} ({error})"),
+        })
+    })?;
     let rows = py
-        .detach(|| match_file::parse_match_text(&text))
+        .detach(|| run_parallel(|| match_file::parse_match_text(&text)))
         .map_err(|error| InvalidInputError::new_err(format!("match_file: {label}: {error}")))?;
     if rows.values.len() < 2 {
         return Err(InvalidInputError::new_err(format!(
@@ -318,7 +325,7 @@ fn py_parse_match_text<'py>(
     label: String,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
     let rows = py
-        .detach(|| match_file::parse_match_text(&text))
+        .detach(|| run_parallel(|| match_file::parse_match_text(&text)))
         .map_err(|error| InvalidInputError::new_err(format!("match_file: {label}: {error}")))?;
     let to_array = |points: Vec<Point3>| {
         let count = points.len();
@@ -421,7 +428,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(py_putative_matches, m)?)?;
     m.add_function(wrap_pyfunction!(py_rmbp, m)?)?;
-    m.add_function(wrap_pyfunction!(py_filter_match_text, m)?)?;
+    m.add_function(wrap_pyfunction!(py_filter_match_file, m)?)?;
     m.add_function(wrap_pyfunction!(py_parse_match_text, m)?)?;
     m.add_function(wrap_pyfunction!(py_format_match_text, m)?)?;
     m.add_function(wrap_pyfunction!(py_ransac, m)?)?;

@@ -28,14 +28,17 @@ from rmbp_rs.stress import transform_points
 __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 
 # Method -> the descriptor sets it unites ("fpfh", a shipped MVDesc weights name, or "tfeat").
-# `mvdesc-32-step400` is the default model's own snapshot at the ablations' budget (400 steps), the
-# fair reference for `mvdesc-128`, `mvdesc-32-pool` and `mvdesc-32-single`.
+# `mvdesc-32-pool` (view pooling, no Fuseption branch) had the default's full budget (3,983 steps);
+# `mvdesc-32-step400` (the default run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
+# view pooling, same settings) have the budget of `mvdesc-128` and `mvdesc-32-single`, so that every
+# ablation has a same-budget reference.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),
     "mvdesc-32": ("mvdesc-32",),
     "mvdesc-32-step400": ("mvdesc-32-step400",),
     "mvdesc-128": ("mvdesc-128",),
     "mvdesc-32-pool": ("mvdesc-32-pool",),
+    "mvdesc-32-pool-step400": ("mvdesc-32-pool-step400",),
     "mvdesc-32-single": ("mvdesc-32-single",),
     "tfeat": ("tfeat",),
     "mvdesc+fpfh": ("mvdesc-32", "fpfh"),

@@ -350,9 +350,11 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "keypoint within 0.1 m under the truth); feature-match recall: pairs whose precision exceeds 5%; registration "
         "recall (RMSE < 0.2 m) with RMBP (the pipeline's defaults) and without it (the same solver on every nearest "
         "match); time per 1,000 descriptors (MVDesc and TFeat: frames read, views chosen, patches cut and the network). "
-        "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs); `mvdesc-32-step400` is "
-        "the shipped model's snapshot at the ablations' 400 steps, their equal-budget reference; `mvdesc+fpfh` unites "
-        "both descriptors' putative matches before the filter.",
+        "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs). `mvdesc-32-pool` (view "
+        "pooling) had the shipped model's budget; `mvdesc-32-step400` (the shipped run's snapshot) and "
+        "`mvdesc-32-pool-step400` (a 400-step view-pooling run) have the budget of `mvdesc-128` and `mvdesc-32-single`; "
+        "`mvdesc+fpfh` unites both "
+        "descriptors' putative matches before the filter.",
         "",
     ]
     ok = [r for r in rows if not r.get("error")]

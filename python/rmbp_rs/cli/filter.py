@@ -5,7 +5,7 @@ and writes the kept matches in the same format with the belief as last column, a
 program does, so their users can switch with no conversion.
 
 The command never imports NumPy: the engine parses the file, filters and formats the kept
-matches in one call (`_core.filter_match_text`), so start-up and file I/O stay small beside the
+matches in one call (`_core.filter_match_file`), so start-up and file I/O stay small beside the
 filter itself (benchmark `rmbp-filter-cli` of the harness's speed suite).
 """
 
@@ -21,7 +21,7 @@ from typing import Any
 
 from rmbp_rs import _core
 from rmbp_rs._core import InvalidInputError
-from rmbp_rs._files import read_text, write_atomically
+from rmbp_rs._files import write_atomically
 from rmbp_rs.config import RMBPConfig
 
 __all__ = ["add_filter_command"]
@@ -76,10 +76,9 @@ def _filter(args: argparse.Namespace) -> int:
         if args.preset == "authors":
             raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
         config = replace(config, consensus_distance=args.consensus)
-    text = read_text(args.match_file, "match_file")
     start = time.perf_counter()
     kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_ = (
-        _core.filter_match_text(text, repr(str(args.match_file)), config._engine_options())
+        _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), config._engine_options())
     )
     seconds = time.perf_counter() - start
     if args.output == "-":
