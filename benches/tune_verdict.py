@@ -26,7 +26,7 @@ from _machine import describe  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", default="/tmp/rmbp-tune")
-    parser.add_argument("--methods", default="ours,ours-strict,ours-relative,ours-absolute,open3d-ransac-100k")
+    parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-relative,ours-absolute,open3d-ransac-100k")
     args = parser.parse_args()
     print(describe(("numpy", "rmbp_rs", "open3d-cpu")))
     from rmbp_rs.synthetic import render_sequence

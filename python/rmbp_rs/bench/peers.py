@@ -115,7 +115,11 @@ class Estimate:
 
 
 def _ours(
-    filter_method: str = "rmbp", solver: str = "ransac", min_margin: float | None | str = "default", rigid_factor: float | None | str = "default"
+    filter_method: str = "rmbp",
+    solver: str = "ransac",
+    min_margin: float | None | str = "default",
+    rigid_factor: float | None | str = "default",
+    rival_support_ratio: float | None = None,
 ) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
@@ -126,7 +130,11 @@ def _ours(
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=filter_config,
-            solve=SolveConfig(method=solver, **({} if min_margin == "default" else {"min_margin": min_margin})),  # type: ignore[arg-type]
+            solve=SolveConfig(
+                method=solver,  # type: ignore[arg-type]
+                **({} if min_margin == "default" else {"min_margin": min_margin}),  # type: ignore[arg-type]
+                **({} if rival_support_ratio is None else {"rival_support_ratio": rival_support_ratio}),
+            ),
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
         result = register(*kp, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
@@ -208,7 +216,7 @@ REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | 
     "ours": (_ours(), None),
     # The verdict's margin test: off (the default before issue 10's last round), and at 0.3.
     "ours-no-margin": (_ours(min_margin=None), None),
-    "ours-margin-0.3": (_ours(min_margin=0.3), None),
+    "ours-margin-0.3": (_ours(min_margin=0.3, rival_support_ratio=0.85), None),
     "ours-relative": (_ours(rigid_factor=None), None),
     "ours-absolute": (_ours(rigid_factor=1.5), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),

@@ -417,12 +417,13 @@ PROVENANCE = """## What the defaults were tuned on
 - `SolveConfig` (consensus `nearest`, `unkept_weight = 0.02`, `verify = "fitness"`, 32 hypotheses): chosen while
   looking at the 17 pairs above 30% overlap of `7scenes-redkitchen` frames 600-999 (issue 3), which are this
   harness's 3DMatch-split pairs of that sequence. Those rows measure the pipeline on data it was tuned on.
-  The verdict's margin test (`SolveConfig.min_margin`, default 0.5: the chosen pose must fit the keypoints twice
-  as well as the best pose of another basin with `rival_support_ratio = 0.85` x its support; `ours-no-margin`
-  turns it off, `ours-margin-0.3` is the earlier opt-in value) was tuned on the generated rooms, where every
-  threshold in 0.27-0.96 gave the same verdict. 0.5 rather than 0.3 was chosen after an earlier run of this
-  harness had shown a wrong pose of the 10-30% split at margin 0.41, so that split's verdict figures are not held
-  out from this one choice.
+  The verdict's margin test (`SolveConfig.min_margin`, default 0.5, with `rival_support_ratio = 1.0`: the chosen
+  pose must fit the keypoints twice as well as the best pose of another basin with at least its support;
+  `ours-no-margin` turns it off, `ours-margin-0.3` is the earlier opt-in setting, 0.3 with ratio 0.85) was tuned on
+  the generated rooms, where every threshold in 0.27-0.96 and every ratio up to 1.0 gave the same verdict. 0.5
+  and 1.0 were chosen after an earlier run of this harness had shown a wrong 10-30% pose at margin 0.41 and a
+  right pose above 30% with a rival of 0.91x its support, so those pairs' verdict figures are not held out from
+  these two choices.
 - Held out from every choice but the margin test's threshold (above): the 9 pairs of 10-30% overlap of
   `7scenes-redkitchen` 600-999 (the 3DLoMatch split), and the structured-outlier sets.
 - `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
