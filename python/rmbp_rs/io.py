@@ -41,11 +41,14 @@ def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
 
 def format_match_file(points_source: NDArray[np.float64], points_target: NDArray[np.float64], values: NDArray[np.float64]) -> str:
     """The match-file text; every float as Python's `repr` writes it, so a round trip loses nothing."""
-    return _core.format_match_text(
-        np.ascontiguousarray(points_source, dtype=np.float64).reshape(-1, 3),
-        np.ascontiguousarray(points_target, dtype=np.float64).reshape(-1, 3),
-        np.ascontiguousarray(values, dtype=np.float64).reshape(-1),
-    )
+    source = np.ascontiguousarray(points_source, dtype=np.float64).reshape(-1, 3)
+    target = np.ascontiguousarray(points_target, dtype=np.float64).reshape(-1, 3)
+    value = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
+    if not (len(source) == len(target) == len(value)):
+        raise InvalidInputError(
+            f"values: expected {len(source)} rows like points_source, got points_target {target.shape}, values {value.shape}"
+        )
+    return _core.format_match_text(source, target, value)
 
 
 def write_match_file(
@@ -57,11 +60,4 @@ def write_match_file(
     protect: tuple[Path, ...] = (),
 ) -> None:
     """Writes a match file atomically (never replacing a path in `protect`)."""
-    source = np.asarray(points_source, dtype=np.float64).reshape(-1, 3)
-    target = np.asarray(points_target, dtype=np.float64).reshape(-1, 3)
-    value = np.asarray(values, dtype=np.float64).reshape(-1)
-    if not (len(source) == len(target) == len(value)):
-        raise InvalidInputError(
-            f"values: expected {len(source)} rows like points_source, got points_target {target.shape}, values {value.shape}"
-        )
-    write_atomically(path, format_match_file(source, target, value), protect=protect)
+    write_atomically(path, format_match_file(points_source, points_target, values), protect=protect)
