@@ -8,7 +8,8 @@ Renders the sequences into DIR (default /tmp/rmbp-tune; about 2.5 min once), run
 `rmbp bench registration` on them with the given methods into DIR/results and prints, per method,
 registration recall and verdict precision (right / converged), then each pair's margin and rival
 support for `ours` (the figures `SolveConfig.min_margin` and `rival_support_ratio` were chosen
-from).
+from) and the support thickness of every converged pose of `ours-no-verdict` (the figure
+`SolveConfig.min_thickness_factor` is checked against).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from _machine import describe  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", default="/tmp/rmbp-tune")
-    parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-relative,ours-absolute,open3d-ransac-100k")
+    parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-no-thickness,ours-no-verdict,ours-relative,ours-absolute,open3d-ransac-100k")
     args = parser.parse_args()
     print(describe(("numpy", "rmbp_rs", "open3d-cpu")))
     from rmbp_rs.synthetic import render_sequence
@@ -50,6 +51,14 @@ def main() -> None:
     print("ours, pairs with a rival of another basin (margin < 1): success, margin, support, rival support")
     for r in sorted((r for r in rows if r["method"] == "ours" and r.get("margin") is not None and r["margin"] < 1), key=lambda r: r["margin"]):
         print(f"  {int(r['success'])} {r['margin']:.3f} {r['num_inliers']} {r['runner_up_support']}")
+    # The planarity test's figure: how far each pose's support leaves its plane, in voxels, for
+    # the right and the wrong poses the verdict of min_inliers alone would call converged.
+    plain = [r for r in rows if r["method"] == "ours-no-verdict" and r.get("support_thickness") is not None and r["converged"]]
+    if plain:
+        print("ours-no-verdict, converged poses: support thickness / voxel (0.05 m), sorted")
+        for right in (True, False):
+            values = sorted(r["support_thickness"] / 0.05 for r in plain if r["success"] == right)
+            print(f"  {'right' if right else 'wrong'} ({len(values)}): " + " ".join(f"{v:.2f}" for v in values))
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Registration a user can trust: the absolute rigidity test, the verdict's margin against the
-best pose of another basin, and the CLI's outputs (names, permissions)."""
+best pose of another basin and its planarity test, and the CLI's outputs (names, permissions)."""
 
 from __future__ import annotations
 
@@ -123,6 +123,39 @@ def test_a_clear_pair_passes_the_margin_test(demo_pair):
     result = rmbp_rs.register(src, ref)
     assert SolveConfig().min_margin == 0.5
     assert result.converged and result.margin is not None and result.margin >= 0.5
+
+
+def test_thickness_is_the_spread_out_of_the_best_plane(rng):
+    from rmbp_rs.pipeline.registration import _thickness
+    from rmbp_rs.demo import rotation_about
+
+    # A tilted 2 m x 1 m sheet with 1 cm of normal noise: thickness 0.01 whatever its pose.
+    sheet = np.column_stack([rng.uniform(0, 2, 4000), rng.uniform(0, 1, 4000), rng.normal(0, 0.01, 4000)])
+    R = rotation_about(np.array([0.3, 1.0, -0.2]), 40.0)
+    assert _thickness(sheet @ R.T + [5.0, -2.0, 1.0]) == pytest.approx(0.01, rel=0.05)
+    box = rng.uniform(-0.5, 0.5, size=(4000, 3)) * [4.0, 2.0, 1.0]
+    assert _thickness(box) == pytest.approx(1 / np.sqrt(12), rel=0.05)
+    assert _thickness(box[:3]) == 0.0
+
+
+@pytest.mark.parametrize("value", [-0.1, float("nan"), float("inf"), True, "0.5"])
+def test_min_thickness_factor_is_validated(value):
+    with pytest.raises(InvalidInputError, match="min_thickness_factor"):
+        SolveConfig(min_thickness_factor=value)
+
+
+def test_planar_support_is_an_honest_failure(demo_pair):
+    src, ref, _ = demo_pair
+    result = rmbp_rs.register(src, ref)
+    voxel = rmbp_rs.RegistrationConfig().downsample.voxel_size
+    assert SolveConfig().min_thickness_factor == 0.5
+    # The demo pair's support spans the room, far more than half a voxel out of any plane.
+    assert result.converged and result.parameters["support_thickness"] >= 0.5 * voxel
+    # A floor the support does not reach: the same pose, reported as a failure with the reason.
+    factor = 2 * result.parameters["support_thickness"] / voxel
+    strict = rmbp_rs.register(src, ref, config=rmbp_rs.RegistrationConfig(solve=SolveConfig(min_thickness_factor=factor)))
+    assert not strict.converged and "lie on one plane" in strict.reason and f"{factor:g} x" in strict.reason
+    np.testing.assert_allclose(strict.T_target_source, result.T_target_source)
 
 
 def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):

@@ -120,6 +120,7 @@ def _ours(
     min_margin: float | None | str = "default",
     rigid_factor: float | None | str = "default",
     rival_support_ratio: float | None = None,
+    min_thickness_factor: float | None | str = "default",
 ) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
@@ -134,6 +135,7 @@ def _ours(
                 method=solver,  # type: ignore[arg-type]
                 **({} if min_margin == "default" else {"min_margin": min_margin}),  # type: ignore[arg-type]
                 **({} if rival_support_ratio is None else {"rival_support_ratio": rival_support_ratio}),
+                **({} if min_thickness_factor == "default" else {"min_thickness_factor": min_thickness_factor}),  # type: ignore[arg-type]
             ),
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
@@ -151,6 +153,7 @@ def _ours(
                 "runner_up_support": result.parameters.get("runner_up_support"),
                 "chosen_keypoint_fitness": result.parameters.get("chosen_keypoint_fitness"),
                 "runner_up_keypoint_fitness": result.parameters.get("runner_up_keypoint_fitness"),
+                "support_thickness": result.parameters.get("support_thickness"),
             },
         )
 
@@ -214,9 +217,12 @@ def _kiss_matcher(pair: PreparedPair) -> Estimate:
 # name -> (runner, package it needs or None)
 REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | None]] = {
     "ours": (_ours(), None),
-    # The verdict's margin test: off (the default before issue 10's last round), and at 0.3.
+    # The verdict's tests: the margin test off, at 0.3, the planarity test off, both off (the
+    # verdict of min_inliers alone, as before issue 10).
     "ours-no-margin": (_ours(min_margin=None), None),
     "ours-margin-0.3": (_ours(min_margin=0.3, rival_support_ratio=0.85), None),
+    "ours-no-thickness": (_ours(min_thickness_factor=None), None),
+    "ours-no-verdict": (_ours(min_margin=None, min_thickness_factor=None), None),
     "ours-relative": (_ours(rigid_factor=None), None),
     "ours-absolute": (_ours(rigid_factor=1.5), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),

@@ -6,7 +6,8 @@ Every step is a public function configured by its own frozen dataclass; `Registr
 nests one per stage. Where each part lives:
 
     config.py       every stage's config, with every default and unit (DownsampleConfig ...
-                    RegistrationConfig, DEFAULT_MIN_MARGIN)
+                    RegistrationConfig, DEFAULT_MIN_MARGIN,
+                    DEFAULT_MIN_THICKNESS_FACTOR)
     clouds.py       load_cloud, downsample, detect_keypoints
     descriptors.py  the DescriptorExtractor protocol, FPFH, the registry of descriptor kinds
                     (register_descriptor), compute_descriptors / compute_descriptor_sets
@@ -29,6 +30,7 @@ from rmbp_rs.formats import format_belief_match_file, read_3dmatch_log
 from rmbp_rs.pipeline.clouds import POINT_CLOUD_SUFFIXES, CloudLike, detect_keypoints, downsample, load_cloud
 from rmbp_rs.pipeline.config import (
     DEFAULT_MIN_MARGIN,
+    DEFAULT_MIN_THICKNESS_FACTOR,
     DescriptorConfig,
     DownsampleConfig,
     FilterConfig,
@@ -82,6 +84,7 @@ __all__ = [
     "RegistrationResult",
     "SolveConfig",
     "DEFAULT_MIN_MARGIN",
+    "DEFAULT_MIN_THICKNESS_FACTOR",
     "SolveResult",
     "add_register_command",
     "compute_descriptor_sets",

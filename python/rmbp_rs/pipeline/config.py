@@ -205,6 +205,10 @@ class FilterConfig:
 # overlay the keypoints at least twice as well as the best pose of another basin.
 DEFAULT_MIN_MARGIN = 0.5
 
+# The verdict's planarity test by default (`SolveConfig.min_thickness_factor`, see there): the
+# support must extend at least half a voxel out of its best-fitting plane.
+DEFAULT_MIN_THICKNESS_FACTOR = 0.5
+
 
 @dataclass(frozen=True)
 class SolveConfig:
@@ -276,6 +280,18 @@ class SolveConfig:
             rival that RANSAC itself would not rank below the chosen pose makes the evidence
             ambiguous (every runner-up of the tuning rooms had 1.0-1.4x the chosen support; 0.85,
             the earlier value, also caught a right pose whose rival had 0.91x).
+        min_thickness_factor: the verdict's planarity test: the result is `converged` only when
+            the source keypoints of the matches that support the chosen pose extend out of their
+            best-fitting plane by at least this many voxel sizes (the standard deviation along
+            their covariance's smallest axis, `RegistrationResult.parameters["support_thickness"]`);
+            otherwise `converged=False` with the thickness in the reason. Why: matches on one
+            plane (a floor, a wall, a table top) look alike to any local descriptor, so a pose
+            that lays the plane onto a plane of the other scan collects support by coincidence,
+            wherever it slides or turns it; support that leaves the plane is what ties the pose
+            down. 0.5 (default, `DEFAULT_MIN_THICKNESS_FACTOR`): thinner than half the keypoints'
+            own spacing is one plane up to their localisation noise. `None`: no test (the
+            thickness is still reported). Measured effect: see `benches/REPORT.md` (the
+            `ours-no-thickness` rows) and the generated rooms of `benches/tune_verdict.py`.
     """
 
     method: Literal["ransac", "fgr"] = "ransac"
@@ -290,6 +306,7 @@ class SolveConfig:
     basin_factor: float = 6.0
     min_margin: float | None = DEFAULT_MIN_MARGIN
     rival_support_ratio: float = 1.0
+    min_thickness_factor: float | None = DEFAULT_MIN_THICKNESS_FACTOR
 
     def __post_init__(self) -> None:
         _choice("SolveConfig", "method", self.method, ("ransac", "fgr"))
@@ -310,6 +327,12 @@ class SolveConfig:
             isinstance(self.min_margin, bool) or not isinstance(self.min_margin, (int, float)) or not 0.0 <= float(self.min_margin) <= 1.0
         ):
             raise _fail("SolveConfig", "min_margin", "a number in [0, 1] or None", self.min_margin)
+        if self.min_thickness_factor is not None and (
+            isinstance(self.min_thickness_factor, bool)
+            or not isinstance(self.min_thickness_factor, (int, float))
+            or not 0.0 <= float(self.min_thickness_factor) < float("inf")
+        ):
+            raise _fail("SolveConfig", "min_thickness_factor", "a finite number >= 0 or None", self.min_thickness_factor)
 
 
 @dataclass(frozen=True)

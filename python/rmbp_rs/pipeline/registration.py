@@ -255,6 +255,7 @@ def register(
                 hypothesis_support=every.hypothesis_support,
                 hypothesis_fitness=hypothesis_fitness,
             )
+            support_source = pool_source[residual_pool < distance]
             parameters["num_consensus_candidates"] = len(pool)
             parameters["num_hypotheses"] = len(every.hypotheses)
         else:
@@ -265,6 +266,7 @@ def register(
                 max_correspondence_distance=distance,
                 sampling_weights=weights,
             )
+            support_source = keypoints_source[kept_pairs[solved.inliers, 0]]
         T_target_source = solved.T_target_source
         fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, distance)
     converged = solved.num_inliers >= min_inliers
@@ -286,6 +288,15 @@ def register(
         reason = (
             f"{solved.num_inliers} of {pool_size} {pool_name} matches agree with the best transform "
             f"(within {config.solve_distance:g}), fewer than min_inliers = {min_inliers}"
+        )
+    thickness = _thickness(support_source)
+    parameters["support_thickness"] = thickness
+    if converged and solve_config.min_thickness_factor is not None and thickness < solve_config.min_thickness_factor * voxel:
+        converged = False
+        reason = (
+            f"the {len(support_source)} matches that agree with the best pose lie on one plane: they extend "
+            f"{thickness:.4g} out of it, less than min_thickness_factor x voxel = "
+            f"{solve_config.min_thickness_factor:g} x {voxel:g}; a planar support does not fix the pose"
         )
 
     # 7. Refine: point-to-plane ICP, only from a pose the evidence supports.
@@ -337,6 +348,16 @@ def _descriptor_sets(name: str, given: Any, rows: int) -> list[NDArray[np.float3
             raise InvalidInputError(f"{label}: expected {rows} rows like the keypoints, got shape {desc.shape}")
         out.append(desc)
     return out
+
+
+def _thickness(points: NDArray[np.float64]) -> float:
+    """How far `points` (N, 3) extend out of their best-fitting plane: the standard deviation
+    along their covariance's smallest axis (0 below 4 points, which always lie on a plane)."""
+    if len(points) < 4:
+        return 0.0
+    centred = points - points.mean(axis=0)
+    smallest = float(np.linalg.eigvalsh(centred.T @ centred / len(points))[0])
+    return float(np.sqrt(max(smallest, 0.0)))
 
 
 def _failed(reason: str, **fields: Any) -> RegistrationResult:
