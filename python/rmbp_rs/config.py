@@ -105,7 +105,10 @@ class RMBPConfig:
             consensus set (beliefs unchanged). `None` (default): RMBP's threshold decides.
         far_sample_rank: the far test's r_l (distance to the l-th nearest point) is estimated
             from a seeded subsample of fraction far_sample_rank / (l + 1), as the distance to the
-            far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it).
+            far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it); a
+            point with a sampled point among its k-NN lists borrows the estimate of the nearest
+            such (r_l is 1-Lipschitz, and that neighbour is far closer than r_l), which saves
+            the query for most points (94% of them up to 5k matches).
         far_exact_below: clouds with at most this many distinct points get the exact r_l.
         algorithm: `"rmbp_rs"` (this library's filter, the fields above) or `"authors"` (the
             authors' program, see `RMBPConfig.authors()`).

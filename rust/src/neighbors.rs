@@ -545,6 +545,16 @@ use crate::rng::splitmix64;
 
 /// `r_l` for every site of `tree` (see the module doc for what exactly is computed).
 pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarThresholds {
+    far_thresholds_near(tree, l, method, None)
+}
+
+/// [`far_thresholds`], where an estimated site with a sampled site among its `knn` lists takes
+/// the estimate of the nearest such: `r_l` is 1-Lipschitz (moving a point by `d` moves its
+/// rank-`l` distance by at most `d`), and that neighbour is within the k-NN distance, a small
+/// fraction of `r_l`; only the other sites need a query of the sample. At l = 100 (up to 5k
+/// matches) nearly every site has one (6% of them do not, for q = 16 and k = 16); at l = 500,
+/// 40% of them. The estimate keeps its mean (the tests check it) and is exact where claimed.
+pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>) -> FarThresholds {
     let s = tree.len();
     if l + 2 > s {
         // rank(a, b) <= S - 2 always, so nothing is ever farther than rank l.
@@ -567,11 +577,35 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
     }
     let (in_sample, sample_pos) = far_sample(tree.positions, l, q, seed);
     let sample_tree = SiteTree::new(&sample_pos);
+    // Each sampled site's own estimate first (when neighbours will borrow it).
+    let sampled_r2: Vec<f64> = match knn {
+        Some(_) => (0..sample_pos.len())
+            .into_par_iter()
+            .with_min_len(64)
+            .map_init(Vec::new, |buf, j| {
+                sample_tree.nearest_keys(&sample_pos[j], j as u32, q, buf);
+                unkey(buf[q - 1]).0
+            })
+            .collect(),
+        None => Vec::new(),
+    };
     // Queries in the cloud tree's order (consecutive queries touch the same sample leaves), the
     // answers scattered back to site order.
     let mut by_tree = vec![0.0; s];
     by_tree.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, r)| {
-        sample_tree.nearest_keys(&tree.pts[t], in_sample[tree.ids[t] as usize], q, buf);
+        let a = tree.ids[t];
+        if let Some(lists) = knn {
+            let own = in_sample[a as usize];
+            if own != u32::MAX {
+                *r = sampled_r2[own as usize];
+                return;
+            }
+            if let Some(&b) = lists.of(a).iter().find(|&&b| in_sample[b as usize] != u32::MAX) {
+                *r = sampled_r2[in_sample[b as usize] as usize];
+                return;
+            }
+        }
+        sample_tree.nearest_keys(&tree.pts[t], in_sample[a as usize], q, buf);
         *r = unkey(buf[q - 1]).0;
     });
     let mut r2 = vec![0.0; s];
@@ -614,7 +648,7 @@ pub fn neighborhoods(positions: &[Point3], k: usize, l: usize, method: FarMethod
     let t_tree = t0.elapsed();
     let knn = knn_lists(&tree, k);
     let t_knn = t0.elapsed();
-    let far = far_thresholds(&tree, l, method);
+    let far = far_thresholds_near(&tree, l, method, Some(&knn));
     if crate::profile::profiling() {
         eprintln!(
             "   neighborhoods n={}: tree {:.2} ms, knn {:.2} ms, far {:.2} ms",
@@ -767,10 +801,19 @@ mod tests {
         assert!(claimed.exact);
         assert_eq!(claimed.r2, exact.r2);
         // Estimated: the true rank the estimated radius stands for (count of other sites within
-        // it) should be l + 1 on average with relative spread about 1/sqrt(q).
-        for q in [16usize, 32] {
-            let est = far_thresholds(&tree, l, FarMethod::Sampled { q, exact_below: 0, seed: 9 });
+        // it) should be l + 1 on average with relative spread about 1/sqrt(q), whether each
+        // site queries the sample or borrows the estimate of a sampled k-NN neighbour.
+        let knn = knn_lists(&tree, 16);
+        for (q, near) in [(16usize, false), (32, false), (16, true), (32, true)] {
+            let method = FarMethod::Sampled { q, exact_below: 0, seed: 9 };
+            let est = far_thresholds_near(&tree, l, method, near.then_some(&knn));
             assert!(!est.exact);
+            if near {
+                // Sampled sites keep their own estimate; the others borrow or query.
+                let plain = far_thresholds(&tree, l, method);
+                let same = (0..sites.len()).filter(|&a| est.r2[a] == plain.r2[a]).count();
+                assert!(same >= sites.len() * q / (l + 1) - sites.len() / 100, "q {q}: {same} unchanged");
+            }
             let mut ratios = Vec::new();
             for a in (0..sites.len()).step_by(7) {
                 let r2 = est.r2[a];
