@@ -1,8 +1,8 @@
 """The tuning data of the solve stage's verdict and the pipeline's rigidity test: six generated
-rooms (`rmbp_rs.synthetic`, seeds 1-3, orbit and line camera paths, 300 frames each, cut into
+rooms (`rmbp_rs.synthetic`, seeds 1-3 unless `--seeds` says otherwise, orbit and line camera paths, 300 frames each, cut into
 50-frame fragments), none of them the harness's evaluation data, registered by the harness.
 
-    .venv/bin/python benches/tune_verdict.py [--work DIR] [--methods ours,ours-strict,...]
+    .venv/bin/python benches/tune_verdict.py [--work DIR] [--seeds 1,2,3] [--methods ours,ours-no-margin,...]
 
 Renders the sequences into DIR (default /tmp/rmbp-tune; about 2.5 min once), runs
 `rmbp bench registration` on them with the given methods into DIR/results and prints, per method,
@@ -27,6 +27,7 @@ from _machine import describe  # noqa: E402
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", default="/tmp/rmbp-tune")
+    parser.add_argument("--seeds", default="1,2,3", help="room seeds (each rendered on both camera paths)")
     parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-no-thickness,ours-no-verdict,ours-relative,ours-absolute,open3d-ransac-100k")
     args = parser.parse_args()
     print(describe(("numpy", "rmbp_rs", "open3d-cpu")))
@@ -34,7 +35,8 @@ def main() -> None:
 
     work = Path(args.work)
     data = []
-    for seed in (1, 2, 3):
+    seeds = [int(v) for v in args.seeds.split(",")]
+    for seed in seeds:
         for path in ("orbit", "line"):
             folder = work / f"{path}-{seed}"
             if not (folder / "frame-000299.pose.txt").is_file():
@@ -43,7 +45,7 @@ def main() -> None:
     out = work / "results"
     subprocess.run([sys.executable, "-m", "rmbp_rs", "bench", "registration", *data, "--methods", args.methods, "--out", str(out), "--quiet"], check=True)
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    print("inputs: 6 generated rooms x 15 fragment pairs with overlap above 10%")
+    print(f"inputs: {2 * len(seeds)} generated rooms (seeds {args.seeds}) x their fragment pairs with overlap above 10%")
     for method in args.methods.split(","):
         mine = [r for r in rows if r["method"] == method and not r["error"]]
         converged = [r for r in mine if r["converged"]]

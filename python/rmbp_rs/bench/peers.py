@@ -128,15 +128,18 @@ def _ours(
         filter_config = FilterConfig(method=filter_method)  # type: ignore[arg-type]
         if rigid_factor != "default":
             filter_config = dataclasses.replace(filter_config, rigid_distance_factor=rigid_factor)
+        # Only the verdict fields a row names; the others keep SolveConfig's defaults.
+        verdict: dict[str, Any] = {}
+        if min_margin != "default":
+            verdict["min_margin"] = min_margin
+        if rival_support_ratio is not None:
+            verdict["rival_support_ratio"] = rival_support_ratio
+        if min_thickness_factor != "default":
+            verdict["min_thickness_factor"] = min_thickness_factor
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=filter_config,
-            solve=SolveConfig(
-                method=solver,  # type: ignore[arg-type]
-                **({} if min_margin == "default" else {"min_margin": min_margin}),  # type: ignore[arg-type]
-                **({} if rival_support_ratio is None else {"rival_support_ratio": rival_support_ratio}),
-                **({} if min_thickness_factor == "default" else {"min_thickness_factor": min_thickness_factor}),  # type: ignore[arg-type]
-            ),
+            solve=SolveConfig(method=solver, **verdict),  # type: ignore[arg-type]
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
         result = register(*kp, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)

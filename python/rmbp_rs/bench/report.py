@@ -424,7 +424,17 @@ PROVENANCE = """## What the defaults were tuned on
   and 1.0 were chosen after an earlier run of this harness had shown a wrong 10-30% pose at margin 0.41 and a
   right pose above 30% with a rival of 0.91x its support, so those pairs' verdict figures are not held out from
   these two choices.
-- Held out from every choice but the margin test's threshold (above): the 9 pairs of 10-30% overlap of
+  The verdict's planarity test (`SolveConfig.min_thickness_factor = 0.5`: the chosen pose's support must extend
+  half a voxel out of its best-fitting plane; `ours-no-thickness` turns it off, `ours-no-verdict` turns off both
+  tests) was added after this harness had shown a wrong 10-30% pose (`900->650`, one true match of 502) whose
+  support lay 0.1-0.2 voxels out of one plane (in two runs), while every right pose here extended 1.1 voxels or more; so that
+  pair's verdict is not held out from it. On the generated rooms (the tuning data, `benches/tune_verdict.py
+  --seeds 1,2,3,4,5,6`, 180 pairs) every right pose's support extends 1.41 voxels or more (165 poses), so no
+  threshold up to 1.4 gives up a right pose there; 0.5 is the cautious end of that range, set by the keypoints'
+  spacing (one voxel), not fitted to a pair. On those 180 pairs the margin test gives up 2 right poses (margins
+  0.094 and 0.124, both in the rooms of seeds 4-6, rendered after the threshold was set): 163 right of 171
+  converged, against 165 right of 180 converged without the verdict's tests (165/180 right poses either way).
+- Held out from every choice but the verdict's thresholds (above): the 9 pairs of 10-30% overlap of
   `7scenes-redkitchen` 600-999 (the 3DLoMatch split), and the structured-outlier sets.
 - `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
 - MVDesc (`descriptors` and `hpatches` rows): every model was trained on `7scenes-redkitchen` frames 0-599
