@@ -553,7 +553,7 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
 /// rank-`l` distance by at most `d`), and that neighbour is within the k-NN distance, a small
 /// fraction of `r_l`; only the other sites need a query of the sample. At l = 100 (up to 5k
 /// matches) nearly every site has one (6% of them do not, for q = 16 and k = 16); at l = 500,
-/// 40% of them. The estimate keeps its mean (the tests check it) and is exact where claimed.
+/// only 40% of them do. The estimate keeps its mean (the tests check it) and is exact where claimed.
 pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>) -> FarThresholds {
     let s = tree.len();
     if l + 2 > s {

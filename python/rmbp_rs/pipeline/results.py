@@ -106,7 +106,10 @@ class RegistrationResult:
         inliers: (K,) bool, solver inliers among `correspondence_set`.
         iterations: RANSAC hypotheses (or FGR iterations) drawn.
         timings: seconds per stage, in pipeline order, plus `"total"`.
-        parameters: the derived values the run used (voxel size, distances, radii, counts).
+        parameters: the derived values the run used (voxel size, distances, radii, counts), and
+            the verdict's figures: `"support_thickness"` (how far the supporting matches extend
+            out of their best-fitting plane, `SolveConfig.min_thickness_factor`),
+            `"chosen_keypoint_fitness"`, `"runner_up_keypoint_fitness"`.
         config: the configuration used.
         margin: how clearly the evidence singles out the pose: `(f_best - f_runner_up) / f_best`
             with f the keypoint fitness of the chosen pose and of the best pose of a different
