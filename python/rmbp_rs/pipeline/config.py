@@ -290,7 +290,9 @@ class SolveConfig:
             wherever it slides or turns it; support that leaves the plane is what ties the pose
             down. 0.5 (default, `DEFAULT_MIN_THICKNESS_FACTOR`): thinner than half the keypoints'
             own spacing is one plane up to their localisation noise. `None`: no test (the
-            thickness is still reported). Measured effect: see `benches/REPORT.md` (the
+            thickness is still reported). A scene that is one plane (a wall scanned on its own)
+            always fails the test; where the descriptor sees texture (MVDesc), such a pose can be
+            right, and a caller who knows the scene is planar turns the test off. Measured effect: see `benches/REPORT.md` (the
             `ours-no-thickness` rows) and the generated rooms of `benches/tune_verdict.py`.
     """
 
