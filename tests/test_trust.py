@@ -175,6 +175,25 @@ def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):
     assert main(["filter", str(path), "--rigid-tolerance", "0.1", "--scale-free"]) == 2
 
 
+def test_register_cli_sets_and_checks_the_verdict_tests(tmp_path, demo_pair, capsys):
+    src, ref, _ = demo_pair
+    np.savetxt(tmp_path / "src.xyz", src[::4])
+    np.savetxt(tmp_path / "ref.xyz", ref[::4])
+    paths = [str(tmp_path / "src.xyz"), str(tmp_path / "ref.xyz")]
+    assert main(["register", *paths, "--json", "-", "--min-margin", "none", "--min-thickness", "none"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["converged"] and summary["config"]["solve"]["min_margin"] is None
+    assert summary["config"]["solve"]["min_thickness_factor"] is None
+    # A thickness floor the support cannot reach: exit status 1, the reason names the test.
+    assert main(["register", *paths, "--json", "-", "--min-thickness", "1000"]) == 1
+    summary = json.loads(capsys.readouterr().out)
+    assert not summary["converged"] and "lie on one plane" in summary["reason"]
+    assert main(["register", *paths, "--min-thickness", "-1"]) == 2
+    assert "min_thickness_factor" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["register", *paths, "--min-margin", "half"])
+
+
 def test_written_files_get_the_umask_permissions(tmp_path, demo_pair):
     src, ref, _ = demo_pair
     np.savetxt(tmp_path / "src.xyz", src[::4])

@@ -41,6 +41,16 @@ def _frames(text: str) -> tuple[int, int]:
     return first, last
 
 
+def _optional_number(text: str) -> float | None:
+    """A number, or `none` (the test off); the config validates the range and names the field."""
+    if text.lower() == "none":
+        return None
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or 'none', got {text!r}") from None
+
+
 def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
     """Adds `rmbp register SOURCE TARGET ...` to an argparse sub-parser collection."""
     parser: argparse.ArgumentParser = subparsers.add_parser(
@@ -67,6 +77,16 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--filter", choices=("rmbp", "mutual", "none"), default=defaults.filter.method, help="match filter (default rmbp)")
     parser.add_argument("--solver", choices=("ransac", "fgr"), default=defaults.solve.method, help="transform solver (default ransac)")
     parser.add_argument("--icp", action="store_true", help="refine with point-to-plane ICP")
+    parser.add_argument(
+        "--min-margin", type=_optional_number, default=defaults.solve.min_margin, metavar="M|none",
+        help=f"the verdict's margin test: the pose must fit the keypoints this fraction better than the best pose of "
+        f"another basin (default {defaults.solve.min_margin:g}; none: off)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--min-thickness", type=_optional_number, default=defaults.solve.min_thickness_factor, metavar="F|none",
+        help=f"the verdict's planarity test: the supporting matches must extend F voxels out of one plane "
+        f"(default {defaults.solve.min_thickness_factor:g}; none: off, e.g. for a scene that is one plane)",
+    )  # fmt: skip
     parser.add_argument("--source-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a SOURCE sequence folder (B exclusive; fused by rmbp_rs.fragments.build_fragment)")
     parser.add_argument("--target-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a TARGET sequence folder (B exclusive)")
     parser.add_argument("--frames", type=_frames, nargs="+", default=None, metavar="A:B", help="frame ranges for sequence folders: one for both, or one for SOURCE then one for TARGET")
@@ -103,7 +123,7 @@ def run_register(args: argparse.Namespace) -> int:
         keypoints=KeypointConfig(method=args.keypoints, max_count=args.max_keypoints),
         descriptors=DescriptorConfig(kind=args.descriptor, mvdesc_weights=args.mvdesc_weights),
         filter=FilterConfig(method=args.filter),
-        solve=SolveConfig(method=args.solver),
+        solve=SolveConfig(method=args.solver, min_margin=args.min_margin, min_thickness_factor=args.min_thickness),
         refine=RefineConfig(icp=bool(args.icp)),
     )
     if args.frames is not None:
