@@ -324,6 +324,18 @@ def test_save_load_round_trip(fragment_600: Fragment, tmp_path: Path) -> None:
         assert loaded.colors is None
 
 
+def test_fusion_gives_the_same_array_every_time(tmp_path: Path) -> None:
+    # Open3D's hash map returns the surface points in a run-dependent order; the fragment sorts
+    # them, so two builds (colours too) are equal element for element, not only as sets.
+    folder = copy_frames(tmp_path, range(600, 605))
+    builds = [build_fragment(folder, (600, 605), integrate_color=True, cache=False) for _ in range(3)]
+    for other in builds[1:]:
+        np.testing.assert_array_equal(other.points, builds[0].points)
+        np.testing.assert_array_equal(other.colors, builds[0].colors)
+    points = builds[0].points
+    assert len(points) > 1000 and (np.diff(points[:, 0]) >= 0).all()
+
+
 def test_colour_fusion_round_trip(tmp_path: Path) -> None:
     folder = copy_frames(tmp_path, range(600, 605))
     fragment = build_fragment(folder, (600, 605), integrate_color=True, cache=False)

@@ -55,7 +55,7 @@ _log = logging.getLogger(__name__)
 _MANIFEST_FORMAT = "rmbp_rs.fragment"
 _MANIFEST_VERSION = 1
 # Bump when fusion changes in a way that changes the points: old cache entries then stop matching.
-_CACHE_VERSION = "fusion-v1"
+_CACHE_VERSION = "fusion-v2"
 # Open3D's defaults, fixed here so they are part of the cache key: 16^3 voxels per block, a
 # truncation of 8 voxels (8 cm at 1 cm voxels, the usual 3DMatch-like setting), and surface points
 # kept where more than 3 observations were fused (drops few-frame sensor noise; see `_fuse`).
@@ -620,10 +620,15 @@ def _fuse(
     if cloud is None or cloud.is_empty():
         return np.zeros((0, 3)), (np.zeros((0, 3)) if params.integrate_color else None)
     points = cloud.point.positions.numpy().astype(np.float64)
+    # The voxel-block hash map hands its surface points out in an order that changes from run to
+    # run (its threads fill it), though the points are the same; sorted, the same frames give the
+    # same array, and everything downstream (voxel averages, keypoints, matches) the same result.
+    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0]))
+    points = points[order]
     colors = None
     if params.integrate_color:
         # Quantised to 8 bits now, as the PLY stores them, so a saved fragment loads back equal.
-        colors = np.rint(np.clip(cloud.point.colors.numpy().astype(np.float64), 0.0, 1.0) * 255.0) / 255.0
+        colors = np.rint(np.clip(cloud.point.colors.numpy().astype(np.float64)[order], 0.0, 1.0) * 255.0) / 255.0
     return points, colors
 
 
