@@ -7,8 +7,9 @@ The ground truth between two fragments a and b of one sequence is
 `T_a_b = inv(a.T_world_fragment) @ b.T_world_fragment` (`fragment_ground_truth`).
 
 Fusion uses Open3D's tensor `VoxelBlockGrid` on the CPU: the legacy `ScalableTSDFVolume` of
-open3d-cpu 0.20.0 returned no points at all on 7-Scenes. Built fragments are cached on disk
-(`$RMBP_CACHE/fragments`, else `$XDG_CACHE_HOME/rmbp_rs/fragments`, else
+open3d-cpu 0.20.0 returned no points at all on 7-Scenes. Its hash map returns the points in a
+run-dependent order, so they are sorted: the same frames give the same array. Built fragments are
+cached on disk (`$RMBP_CACHE/fragments`, else `$XDG_CACHE_HOME/rmbp_rs/fragments`, else
 `~/.cache/rmbp_rs/fragments`), keyed by the sequence, the frames, the parameters and the sizes and
 modification times of the files read, so building the same fragment again is a load.
 
