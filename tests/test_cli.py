@@ -157,12 +157,40 @@ def test_filter_matches_the_in_process_call(match_file, tmp_path):
         assert np.array_equal(kept.values, expected.belief[expected.inliers])
 
 
-def test_filter_command_never_imports_numpy(match_file, tmp_path):
+def test_filter_command_never_imports_numpy_or_dataclasses(match_file, tmp_path):
+    # Each of these was a measured part of the command's start-up (benches/RESULTS.md): NumPy
+    # ~0.1 s, dataclasses with inspect ~25 ms, typing, pathlib and shutil a few ms each.
     path, _ = match_file
-    code = (
-        "import sys; from rmbp_rs.cli import main; "
-        f"status = main(['filter', {str(path)!r}, '-o', {str(tmp_path / 'o.txt')!r}]); "
-        "assert 'numpy' not in sys.modules, 'numpy was imported'; sys.exit(status)"
-    )
-    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert completed.returncode == 0, completed.stderr
+    heavy = ("numpy", "dataclasses", "inspect", "typing", "pathlib", "shutil", "json")
+    for flags in ([], ["--belief-threshold", "0.6", "--rigid-tolerance", "0.1", "--consensus", "0.2"]):
+        code = (
+            "import sys; from rmbp_rs.cli import main; "
+            f"status = main(['filter', {str(path)!r}, '-o', {str(tmp_path / 'o.txt')!r}, *{flags!r}]); "
+            f"loaded = sorted(set({heavy!r}) & set(sys.modules)); "
+            "assert not loaded, f'imported {loaded}'; sys.exit(status)"
+        )
+        completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert completed.returncode == 0, completed.stderr
+
+
+def test_filter_command_defaults_are_the_config_defaults():
+    # `rmbp filter` starts from the engine's defaults (no config dataclass); they must be
+    # RMBPConfig()'s, key by key, or the command and the Python call would filter differently.
+    from rmbp_rs import _core
+
+    assert _core.default_rmbp_options() == RMBPConfig()._engine_options()
+
+
+def test_filter_command_checks_its_values_by_field(match_file, capsys):
+    path, _ = match_file
+    for flag, value, field in [
+        ("--belief-threshold", "1.5", "belief_threshold"),
+        ("--belief-threshold", "nan", "belief_threshold"),
+        ("--rigid-tolerance", "0", "rigid_distance"),
+        ("--consensus", "-0.1", "consensus_distance"),
+        ("--consensus", "inf", "consensus_distance"),
+    ]:
+        assert main(["filter", str(path), flag, value]) == 2
+        assert f"RMBPConfig.{field}" in capsys.readouterr().err
+    assert main(["filter", str(path), "--preset", "authors", "--belief-threshold", "-1"]) == 2
+    assert "RMBPConfig.belief_threshold" in capsys.readouterr().err

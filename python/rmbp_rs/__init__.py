@@ -2,17 +2,23 @@
 
 The engine (putative matching, RMBP, RANSAC) runs in Rust with the GIL released; `register` runs
 the whole pipeline (downsample, keypoints, descriptors, matches, filter, solve, refine). `import
-rmbp_rs` loads the extension alone; NumPy comes with the first engine name used, Open3D and torch
-where they are used.
+rmbp_rs` loads the extension alone; NumPy (or the config dataclasses) comes with the first name
+that needs it, Open3D and torch where they are used.
 """
 
-from typing import TYPE_CHECKING, Any
+from __future__ import annotations
+
+# Not `typing.TYPE_CHECKING`: importing typing took about 7 ms of `rmbp filter`'s start-up, and
+# type checkers treat any name TYPE_CHECKING as true.
+TYPE_CHECKING = False
 
 from rmbp_rs._core import EngineFailure, InvalidInputError, __version__
-from rmbp_rs.config import RansacConfig, RMBPConfig
 
 if TYPE_CHECKING:
+    from typing import Any
+
     from rmbp_rs._engine import PutativeMatches, RansacResult, RMBPResult, putative_matches, ransac, rmbp
+    from rmbp_rs.config import RansacConfig, RMBPConfig
     from rmbp_rs.fragments import Fragment, build_fragment, build_fragments, load_fragment, save_fragment
     from rmbp_rs.io import read_match_file, write_match_file
     from rmbp_rs.pipeline import (
@@ -30,8 +36,10 @@ if TYPE_CHECKING:
     from rmbp_rs.sequence import RGBDSequence
 
 # Everything that needs NumPy or more loads on first use (PEP 562): `rmbp filter` runs on the
-# extension alone, and NumPy's import (~0.1 s) was a third of that command's time.
+# extension alone, and NumPy's import (~0.1 s) was a third of that command's time. The config
+# classes too: `dataclasses` (with `inspect`) took about 25 ms of that command's start-up.
 _LAZY = {
+    **dict.fromkeys(("RansacConfig", "RMBPConfig"), "rmbp_rs.config"),
     **dict.fromkeys(("PutativeMatches", "RansacResult", "RMBPResult", "putative_matches", "ransac", "rmbp"), "rmbp_rs._engine"),
     **dict.fromkeys(("read_match_file", "write_match_file"), "rmbp_rs.io"),
     **dict.fromkeys(("Fragment", "build_fragment", "build_fragments", "load_fragment", "save_fragment"), "rmbp_rs.fragments"),

@@ -1,12 +1,14 @@
 """Reading and writing files the way every command does, with no NumPy (so that `rmbp filter`
 need not import it): UTF-8 text with errors that name the argument, and atomic writes that never
-replace the user's inputs and give the new file the usual permissions."""
+replace the user's inputs and give the new file the usual permissions.
+
+`os.path`, not `pathlib`: pathlib's import (with `urllib.parse` and `ipaddress`) took about 4 ms,
+a twentieth of `rmbp filter`'s start-up."""
 
 from __future__ import annotations
 
 import os
 import time
-from pathlib import Path
 
 from rmbp_rs._core import InvalidInputError
 
@@ -16,13 +18,14 @@ __all__ = ["publish_mode", "read_text", "write_atomically"]
 def read_text(path: str | os.PathLike[str], what: str) -> str:
     """The UTF-8 text of `path`; a missing or unreadable file is an `InvalidInputError` naming
     `what` (the argument) and the path."""
-    path = Path(path)
+    name = os.fspath(path)
     try:
-        return path.read_text(encoding="utf-8")
+        with open(name, encoding="utf-8") as stream:
+            return stream.read()
     except FileNotFoundError:
-        raise InvalidInputError(f"{what}: no such file {str(path)!r}") from None
+        raise InvalidInputError(f"{what}: no such file {name!r}") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidInputError(f"{what}: cannot read {str(path)!r} ({exc})") from None
+        raise InvalidInputError(f"{what}: cannot read {name!r} ({exc})") from None
 
 
 def publish_mode(path: str | os.PathLike[str]) -> None:
@@ -33,33 +36,39 @@ def publish_mode(path: str | os.PathLike[str]) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
-def write_atomically(path: str | os.PathLike[str], text: str, *, protect: tuple[Path, ...] = ()) -> None:
+def write_atomically(
+    path: str | os.PathLike[str], text: str, *, protect: tuple[str | os.PathLike[str], ...] = ()
+) -> None:
     """Writes `text` to `path` through a temporary file and a rename, so a reader never sees half a
     file; refuses to replace any path in `protect` (the user's inputs)."""
-    path = Path(path)
-    target = path.resolve()
+    name = os.fspath(path)
+    target = os.path.realpath(name)
     for guarded in protect:
-        if guarded.exists() and target.exists() and os.path.samefile(guarded, target):
-            raise InvalidInputError(f"output: {str(path)!r} is an input file; refusing to overwrite it")
-    directory = target.parent
-    if not directory.is_dir():
-        raise InvalidInputError(f"output: directory {str(directory)!r} does not exist")
+        if os.path.exists(guarded) and os.path.exists(target) and os.path.samefile(guarded, target):
+            raise InvalidInputError(f"output: {name!r} is an input file; refusing to overwrite it")
+    directory = os.path.dirname(target)
+    if not os.path.isdir(directory):
+        raise InvalidInputError(f"output: directory {directory!r} does not exist")
     handle, temporary = _create_beside(target)
     try:
         with os.fdopen(handle, "w", encoding="utf-8") as stream:
             stream.write(text)
         os.replace(temporary, target)
     except BaseException:
-        Path(temporary).unlink(missing_ok=True)
+        try:
+            os.unlink(temporary)
+        except FileNotFoundError:
+            pass
         raise
 
 
-def _create_beside(target: Path) -> tuple[int, Path]:
-    """A new temporary file next to `target`, opened exclusively for writing and created 0666 less
-    the umask like any new file. Not `tempfile`: its import (with `shutil`) took about 7 ms, a
-    fifteenth of `rmbp filter`'s start-up."""
+def _create_beside(target: str) -> tuple[int, str]:
+    """A new temporary file next to `target` (an absolute path), opened exclusively for writing
+    and created 0666 less the umask like any new file. Not `tempfile`: its import (with `shutil`)
+    took about 7 ms, a fifteenth of `rmbp filter`'s start-up."""
+    directory, base = os.path.split(target)
     for attempt in range(100):
-        temporary = target.with_name(f".{target.name}.{os.getpid()}.{time.monotonic_ns()}.{attempt}.tmp")
+        temporary = os.path.join(directory, f".{base}.{os.getpid()}.{time.monotonic_ns()}.{attempt}.tmp")
         try:
             return os.open(temporary, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666), temporary
         except FileExistsError:

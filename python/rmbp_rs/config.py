@@ -6,48 +6,14 @@ silent; `None` means "derived from the number of matches N" as documented per fi
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, fields
 
+from rmbp_rs._checks import check_bool as _check_bool
+from rmbp_rs._checks import check_float as _check_float
+from rmbp_rs._checks import check_int as _check_int
 from rmbp_rs._core import InvalidInputError
 
 __all__ = ["RMBPConfig", "RansacConfig"]
-
-
-def _check_int(owner: str, name: str, value: object, minimum: int, *, optional: bool = False) -> None:
-    if value is None and optional:
-        return
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InvalidInputError(f"{owner}.{name}: expected an int, got {value!r}")
-    if value < minimum:
-        raise InvalidInputError(f"{owner}.{name}: expected an int >= {minimum}, got {value!r}")
-
-
-def _check_float(
-    owner: str,
-    name: str,
-    value: object,
-    *,
-    low: float,
-    high: float = math.inf,
-    low_open: bool = False,
-    high_open: bool = False,
-    optional: bool = False,
-) -> None:
-    if value is None and optional:
-        return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise InvalidInputError(f"{owner}.{name}: expected a finite number, got {value!r}")
-    too_low = value <= low if low_open else value < low
-    too_high = value >= high if high_open else value > high
-    if too_low or too_high:
-        interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open or high == math.inf else ']'}"
-        raise InvalidInputError(f"{owner}.{name}: expected a number in {interval}, got {value!r}")
-
-
-def _check_bool(owner: str, name: str, value: object) -> None:
-    if not isinstance(value, bool):
-        raise InvalidInputError(f"{owner}.{name}: expected a bool, got {value!r}")
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,9 @@
 //! 38,550-row file the Python reader took about 0.15 s, this one about 0.01 s).
 //!
 //! A match file holds a first line N, then N lines `x1 y1 z1 x2 y2 z2 value`: a source point, its
-//! matched target point and a per-match value (the prior on input, the belief on output). Any
-//! whitespace separates fields; blank lines are ignored.
+//! matched target point and a per-match value (the prior on input, the belief on output). ASCII
+//! whitespace separates fields, as in the authors' C++ reader (`>>` in the C locale); blank lines
+//! are ignored. (Splitting on Unicode whitespace instead took half of the parse's time.)
 
 use rayon::prelude::*;
 
@@ -72,9 +73,9 @@ pub enum MatchFileError {
 
 /// Parses a match file's text.
 pub fn parse_match_text(text: &str) -> Result<MatchRows, MatchFileError> {
-    let mut lines = text.lines().enumerate().filter(|(_, line)| !line.trim().is_empty());
+    let mut lines = text.lines().enumerate().filter(|(_, line)| !line.trim_ascii().is_empty());
     let (_, header) = lines.next().ok_or(MatchFileError::Empty)?;
-    let mut header_fields = header.split_whitespace();
+    let mut header_fields = header.split_ascii_whitespace();
     let count = match (header_fields.next(), header_fields.next()) {
         (Some(field), None) if field.bytes().all(|b| b.is_ascii_digit()) => field.parse::<usize>().ok(),
         _ => None,
@@ -105,7 +106,7 @@ pub fn parse_match_text(text: &str) -> Result<MatchRows, MatchFileError> {
 fn parse_line(number: usize, line: &str) -> Result<[f64; 7], MatchFileError> {
     let mut fields = [0.0f64; 7];
     let mut filled = 0;
-    for field in line.split_whitespace() {
+    for field in line.split_ascii_whitespace() {
         if filled < 7 {
             fields[filled] = field.parse::<f64>().map_err(|_| MatchFileError::NotNumeric { line: number, text: line.to_string() })?;
         }
@@ -224,5 +225,7 @@ mod tests {
         assert!(matches!(parse_match_text("1\r\n0 0 nan 1 1 1 0.5\r\n"), Err(MatchFileError::NonFinite { line: 2, .. })));
         let rows = parse_match_text("  1 \r\n\t0 0 0   1 1 1 0.5 \r\n\r\n").unwrap();
         assert_eq!(rows.values, vec![0.5]);
+        // Only ASCII whitespace separates fields (the authors' reader): a no-break space does not.
+        assert!(matches!(parse_match_text("1\n0 0 0\u{a0}1 1 1 0.5\n"), Err(MatchFileError::NotNumeric { line: 2, .. })));
     }
 }

@@ -254,6 +254,38 @@ fn py_rmbp<'py>(
     ))
 }
 
+/// The engine's defaults (`RmbpConfig::default()`) as the options dict that
+/// `RMBPConfig()._engine_options()` gives: `rmbp filter` starts from it without importing the
+/// config dataclasses (`dataclasses` and its `inspect` were a third of the command's start-up),
+/// and a test checks that the two agree key for key.
+#[pyfunction]
+#[pyo3(name = "default_rmbp_options")]
+fn py_default_rmbp_options(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::PyDict>> {
+    let c = RmbpConfig::default();
+    let options = pyo3::types::PyDict::new(py);
+    options.set_item("algorithm", "rmbp_rs")?;
+    options.set_item("k", c.k)?;
+    options.set_item("l", c.l)?;
+    options.set_item("max_compatible", c.max_compatible)?;
+    options.set_item("max_incompatible", c.max_incompatible)?;
+    options.set_item("lambda_", c.lambda)?;
+    options.set_item("max_iterations", c.max_iterations)?;
+    options.set_item("tolerance", c.tolerance)?;
+    options.set_item("belief_threshold", c.belief_threshold)?;
+    options.set_item("mutual_neighbors", c.mutual_neighbors)?;
+    options.set_item("cascade", c.cascade)?;
+    options.set_item("cascade_min_matches", c.cascade_min_matches)?;
+    options.set_item("cascade_k", c.cascade_k)?;
+    options.set_item("cascade_max_incompatible", c.cascade_max_incompatible)?;
+    options.set_item("refine_rounds", c.refine_rounds)?;
+    options.set_item("rigid_tolerance", c.rigid_tolerance)?;
+    options.set_item("rigid_distance", c.rigid_distance)?;
+    options.set_item("consensus_distance", c.consensus_distance)?;
+    options.set_item("far_sample_rank", c.far_sample_rank)?;
+    options.set_item("far_exact_below", c.far_exact_below)?;
+    Ok(options)
+}
+
 /// The tuple `rmbp` returns.
 type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
 
@@ -429,6 +461,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(py_putative_matches, m)?)?;
     m.add_function(wrap_pyfunction!(py_rmbp, m)?)?;
     m.add_function(wrap_pyfunction!(py_filter_match_file, m)?)?;
+    m.add_function(wrap_pyfunction!(py_default_rmbp_options, m)?)?;
     m.add_function(wrap_pyfunction!(py_parse_match_text, m)?)?;
     m.add_function(wrap_pyfunction!(py_format_match_text, m)?)?;
     m.add_function(wrap_pyfunction!(py_ransac, m)?)?;

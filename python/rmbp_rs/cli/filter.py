@@ -12,17 +12,16 @@ filter itself (benchmark `rmbp-filter-cli` of the harness's speed suite).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from dataclasses import replace
-from pathlib import Path
-from typing import Any
 
-from rmbp_rs import _core
+from rmbp_rs import TYPE_CHECKING, _core
+from rmbp_rs._checks import check_float
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._files import write_atomically
-from rmbp_rs.config import RMBPConfig
+
+if TYPE_CHECKING:
+    from typing import Any
 
 __all__ = ["add_filter_command"]
 
@@ -30,7 +29,7 @@ __all__ = ["add_filter_command"]
 def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
     """Adds `rmbp filter ...` to an argparse sub-parser collection."""
     filt: argparse.ArgumentParser = subparsers.add_parser("filter", help="filter a match file with RMBP")
-    filt.add_argument("match_file", type=Path, help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
+    filt.add_argument("match_file", help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
     filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
     filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
     filt.add_argument(
@@ -61,24 +60,11 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _filter(args: argparse.Namespace) -> int:
-    config = RMBPConfig.authors() if args.preset == "authors" else RMBPConfig()
-    if args.preset == "authors" and (args.rigid_tolerance is not None or args.scale_free):
-        raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free")
-    if args.belief_threshold is not None:
-        config = replace(config, belief_threshold=args.belief_threshold)
-    if args.scale_free and args.rigid_tolerance is not None:
-        raise InvalidInputError("--scale-free: contradicts --rigid-tolerance (scale-free means no rigidity test)")
-    if args.rigid_tolerance is not None:
-        config = replace(config, rigid_distance=args.rigid_tolerance)
-    if args.scale_free:
-        config = replace(config, rigid_tolerance=None, rigid_distance=None)
-    if args.consensus is not None:
-        if args.preset == "authors":
-            raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
-        config = replace(config, consensus_distance=args.consensus)
+    options = _options(args)
+    start = time.perf_counter()
     start = time.perf_counter()
     kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_ = (
-        _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), config._engine_options())
+        _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), options)
     )
     seconds = time.perf_counter() - start
     if args.output == "-":
@@ -97,13 +83,15 @@ def _filter(args: argparse.Namespace) -> int:
         "iterations": iterations,
         "converged": converged,
         "lambda": lambda_,
-        "belief_threshold": config.belief_threshold,
-        "rigid_tolerance": config.rigid_tolerance,
-        "rigid_distance": config.rigid_distance,
-        "consensus_distance": config.consensus_distance,
+        "belief_threshold": options["belief_threshold"],
+        "rigid_tolerance": options["rigid_tolerance"],
+        "rigid_distance": options["rigid_distance"],
+        "consensus_distance": options["consensus_distance"],
         "seconds": seconds,
     }
     if args.json:
+        import json  # only here: its import is a few ms of every run's start-up
+
         if output == "-":
             print(json.dumps(summary), file=sys.stderr)
         else:
@@ -111,3 +99,34 @@ def _filter(args: argparse.Namespace) -> int:
     elif output != "-":
         print(f"kept {summary['num_kept']} of {summary['num_matches']} matches -> {output}")
     return 0
+
+
+def _options(args: argparse.Namespace) -> dict[str, object]:
+    """The engine options the flags ask for: `RMBPConfig()`'s (or `RMBPConfig.authors()`'s) with
+    the flags' values, each checked as that field is (the messages name the field)."""
+    if args.preset == "authors":
+        if args.rigid_tolerance is not None or args.scale_free:
+            raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free")
+        if args.consensus is not None:
+            raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
+        # Only this preset needs the config class (and the dataclasses import that comes with it).
+        from rmbp_rs.config import RMBPConfig
+
+        options = RMBPConfig.authors()._engine_options()
+    else:
+        # The engine's own defaults, which are RMBPConfig()'s (a test compares them key by key).
+        options = _core.default_rmbp_options()
+    if args.scale_free and args.rigid_tolerance is not None:
+        raise InvalidInputError("--scale-free: contradicts --rigid-tolerance (scale-free means no rigidity test)")
+    if args.belief_threshold is not None:
+        check_float("RMBPConfig", "belief_threshold", args.belief_threshold, low=0.0, high=1.0)
+        options["belief_threshold"] = args.belief_threshold
+    if args.rigid_tolerance is not None:
+        check_float("RMBPConfig", "rigid_distance", args.rigid_tolerance, low=0.0, low_open=True)
+        options["rigid_distance"] = args.rigid_tolerance
+    if args.scale_free:
+        options.update(rigid_tolerance=None, rigid_distance=None)
+    if args.consensus is not None:
+        check_float("RMBPConfig", "consensus_distance", args.consensus, low=0.0, low_open=True)
+        options["consensus_distance"] = args.consensus
+    return options
