@@ -114,6 +114,9 @@ def plan(
             requires = None if stage in ("putative_matches", "rmbp-filter-cli") else "open3d"
             for size in sizes[stage]:
                 repeats = 5 if size <= 5000 else (3 if size <= 50000 else 1)
+                if stage == "rmbp-filter-cli":
+                    # Under a second a pair, and a start-up's timing scatters more than a call's.
+                    repeats = 7
                 add(f"{stage}/{size}", stage, requires, {"size": size, "repeats": repeats})
     elif suite == "descriptors":
         tfeat = str((data_root or Path(".")) / "tfeat" / "tfeat-liberty.params")

@@ -311,13 +311,21 @@ def _outliers(task: dict[str, Any], row: dict[str, Any]) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
-def _median_seconds(function: Any, repeats: int) -> float:
-    times = []
+def _paired_median_seconds(ours: Any, reference: Any, repeats: int) -> tuple[float, float]:
+    """Median seconds of `repeats` calls of `ours` and of `reference`, taken in turn (ours,
+    reference, ours, ...) after one untimed call of each: this machine is shared and its speed
+    drifts within seconds, and timing one side after the other put that drift into the ratio (the
+    filter command's ratio read 1.34 and 1.10 in two runs a minute apart, its reference 0.31 and
+    0.38 s)."""
+    ours()
+    reference()
+    times: tuple[list[float], list[float]] = ([], [])
     for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+        for side, function in enumerate((ours, reference)):
+            start = time.perf_counter()
+            function()
+            times[side].append(time.perf_counter() - start)
+    return float(np.median(times[0])), float(np.median(times[1]))
 
 
 def _stress(size: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
@@ -346,27 +354,30 @@ def _speed(task: dict[str, Any], row: dict[str, Any]) -> None:
         rng = np.random.default_rng(0)
         a = rng.standard_normal((size, 32), dtype=np.float32)
         b = rng.standard_normal((size, 32), dtype=np.float32)
-        seconds = _median_seconds(lambda: rmbp_rs.putative_matches(a, b, mutual=True), repeats)
-        reference = _median_seconds(lambda: np.argmin(-2.0 * (a @ b.T), axis=1), repeats)
+        seconds, reference = _paired_median_seconds(
+            lambda: rmbp_rs.putative_matches(a, b, mutual=True), lambda: np.argmin(-2.0 * (a @ b.T), axis=1), repeats
+        )
         row.update(reference="numpy matrix product + argmin, same shapes", dimension=32)
     elif stage == "ransac":
         p, q, _ = _stress(size)
         iterations = int(spec.get("iterations", 10_000))
         config = rmbp_rs.RansacConfig(max_iterations=iterations, confidence=1.0, edge_length_ratio=None)
-        seconds = _median_seconds(lambda: rmbp_rs.ransac(p, q, max_correspondence_distance=0.05, config=config), repeats)
-        reference = _median_seconds(lambda: _open3d_fixed_ransac(p, q, iterations), repeats)
+        seconds, reference = _paired_median_seconds(
+            lambda: rmbp_rs.ransac(p, q, max_correspondence_distance=0.05, config=config),
+            lambda: _open3d_fixed_ransac(p, q, iterations),
+            repeats,
+        )
         row.update(reference=f"Open3D correspondence RANSAC, {iterations} iterations, no checkers", iterations=iterations)
     elif stage == "rmbp":
         p, q, is_true = _stress(size)
         result = rmbp_rs.rmbp(p, q)
-        seconds = _median_seconds(lambda: rmbp_rs.rmbp(p, q), repeats)
-        reference = _median_seconds(lambda: _open3d_knn_pass(p, q), repeats)
+        seconds, reference = _paired_median_seconds(lambda: rmbp_rs.rmbp(p, q), lambda: _open3d_knn_pass(p, q), repeats)
         quality = match_quality(np.asarray(result.inliers), is_true)
         row.update(reference="Open3D k-NN pass (k = 10) over both clouds' matched points", inlier_precision=quality.inlier_precision, inlier_recall=quality.inlier_recall)
     elif stage == "rmbp-filter-cli":
         p, q, _ = _stress(size)
-        seconds, reference = _filter_cli(p, q, repeats)
-        row.update(reference="the in-process rmbp_rs.rmbp call on the same matches")
+        seconds, reference, command = _filter_cli(p, q, repeats)
+        row.update(reference="the in-process rmbp_rs.rmbp call on the same matches", command=command)
     else:
         raise RuntimeError(f"unknown speed stage {stage!r}")
     row.update(seconds=seconds, reference_seconds=reference, ratio_to_reference=seconds / reference if reference > 0 else None, seconds_per_match=seconds / size)
@@ -399,18 +410,24 @@ def _open3d_knn_pass(p: NDArray[np.float64], q: NDArray[np.float64]) -> None:
         search.knn_search(points, 10)
 
 
-def _filter_cli(p: NDArray[np.float64], q: NDArray[np.float64], repeats: int) -> tuple[float, float]:
-    """(seconds of `rmbp filter FILE` as a subprocess, seconds of the in-process call)."""
+def _filter_cli(p: NDArray[np.float64], q: NDArray[np.float64], repeats: int) -> tuple[float, float, str]:
+    """(seconds of `rmbp filter FILE` as a subprocess, seconds of the in-process call, the command).
+
+    The command is the `rmbp` console script beside this interpreter, as a user runs it (`python -m
+    rmbp_rs`, which also loads `runpy`, about 6 ms, only where no script is installed)."""
     import rmbp_rs
     from rmbp_rs.io import write_match_file
 
+    script = Path(sys.executable).with_name("rmbp")
+    launcher = [str(script)] if script.is_file() else [sys.executable, "-m", "rmbp_rs"]
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "matches.txt"
         write_match_file(path, p, q, np.full(len(p), 0.5))
-        command = [sys.executable, "-m", "rmbp_rs", "filter", str(path), "-o", str(Path(folder) / "out.txt")]
-        cli = _median_seconds(lambda: subprocess.run(command, check=True, capture_output=True), repeats)
-    in_process = _median_seconds(lambda: rmbp_rs.rmbp(p, q), repeats)
-    return cli, in_process
+        command = [*launcher, "filter", str(path), "-o", str(Path(folder) / "out.txt")]
+        cli, in_process = _paired_median_seconds(
+            lambda: subprocess.run(command, check=True, capture_output=True), lambda: rmbp_rs.rmbp(p, q), repeats
+        )
+    return cli, in_process, " ".join(["rmbp" if script.is_file() else "python -m rmbp_rs", "filter", "FILE", "-o", "OUT"])
 
 
 # ----------------------------------------------------------------------------------------------
