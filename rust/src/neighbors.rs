@@ -268,7 +268,7 @@ impl<'a> SiteTree<'a> {
     /// Scans `leaf`, then climbs to the root, searching each ancestor's other child: every node
     /// off that path is in one of those subtrees, and the nearest ones come first.
     fn climb(&self, leaf: usize, q: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {
-        self.scan_leaf(leaf, q, exclude, m, out);
+        self.scan_first_leaf(leaf, q, exclude, m, out);
         let mut node = leaf;
         while self.parent[node] != u32::MAX {
             let up = &self.nodes[self.parent[node] as usize];
@@ -280,6 +280,33 @@ impl<'a> SiteTree<'a> {
             }
             node = self.parent[node] as usize;
         }
+    }
+
+    /// [`SiteTree::scan_leaf`] into an empty list: every lane enters, so the lanes' keys are
+    /// selected and sorted at once instead of inserted one by one (the insertions' shifting was
+    /// most of a k-NN query's time: 8% less time for `rmbp` on 5k stress matches). Same list,
+    /// exactly. (The leaf and its sibling in one batch saved nothing: the sibling is often pruned.)
+    fn scan_first_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
+        debug_assert!(best.is_empty());
+        let nd = &self.nodes[node];
+        let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
+        let (xs, ys, zs) = (&self.axes[0][lo..lo + LEAF], &self.axes[1][lo..lo + LEAF], &self.axes[2][lo..lo + LEAF]);
+        let mut keys = [0u128; LEAF];
+        let mut count = 0;
+        for l in 0..len {
+            let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
+            let id = self.ids[lo + l];
+            // Written always, counted only when not excluded (the next lane overwrites it).
+            keys[count] = key(dx * dx + dy * dy + dz * dz, id);
+            count += (id != exclude) as usize;
+        }
+        let keys = &mut keys[..count];
+        if count > m {
+            keys.select_nth_unstable(m - 1);
+        }
+        let kept = &mut keys[..count.min(m)];
+        kept.sort_unstable();
+        best.extend_from_slice(kept);
     }
 
     #[inline]
