@@ -45,7 +45,11 @@ def test_recall_at_least_open3d_ransac(fragments):
         (kp_b, desc_b), (kp_a, desc_a) = features[b], features[a]
         points_b, points_a = np.asarray(fragments[b].points), np.asarray(fragments[a].points)
 
-        result, seconds = timed(register, kp_b, kp_a, keypoints=(kp_b, kp_a), descriptors=(desc_b, desc_a), config=config)
+        # The fragments themselves go in (with the shared keypoints and descriptors), so the
+        # verdict's free-space test reads their depth frames, as for any user with fragments.
+        result, seconds = timed(
+            register, fragments[b], fragments[a], keypoints=(kp_b, kp_a), descriptors=(desc_b, desc_a), config=config
+        )
         rmse = correspondence_rmse(points_b, points_a, result.T_target_source, T_truth) if result.converged else float("inf")
         ours.append(PairOutcome(b, a, overlap, rmse, seconds, result.num_inliers))
 

@@ -190,6 +190,12 @@ def test_register_cli_sets_and_checks_the_verdict_tests(tmp_path, demo_pair, cap
     assert not summary["converged"] and "lie on one plane" in summary["reason"]
     assert main(["register", *paths, "--min-thickness", "-1"]) == 2
     assert "min_thickness_factor" in capsys.readouterr().err
+    # Bare clouds: the free-space test has no views to read; its option is still checked.
+    assert main(["register", *paths, "--json", "-", "--max-free-space", "none"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["config"]["solve"]["max_free_space"] is None and summary["parameters"]["free_space_violation"] is None
+    assert main(["register", *paths, "--max-free-space", "2"]) == 2
+    assert "max_free_space" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["register", *paths, "--min-margin", "half"])
 
@@ -239,3 +245,76 @@ def test_filter_consensus_flag(tmp_path, capsys):
     expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig(rigid_distance=0.075, consensus_distance=0.1))
     assert summary["consensus_distance"] == 0.1 and summary["num_kept"] == int(expected.inliers.sum())
     assert main(["filter", str(path), "--preset", "authors", "--consensus", "0.1"]) == 2
+
+
+def _kitchen_fragments():
+    from conftest import require_data
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth
+
+    data = require_data("7scenes-redkitchen")
+    source = build_fragment(data, (650, 700))
+    target = build_fragment(data, (600, 650))
+    return source, target, fragment_ground_truth(target, source)
+
+
+def test_free_space_violation_separates_the_true_pose_from_wrong_ones():
+    # Real Kinect fragments: under the truth nearly every projection lies on or behind the other
+    # fragment's measured surfaces; turning or shifting the pose puts many in front of them.
+    from rmbp_rs.demo import rotation_about
+    from rmbp_rs.pipeline.visibility import free_space_violation
+
+    source, target, truth = _kitchen_fragments()
+    points_source, points_target = np.asarray(source.points)[::20], np.asarray(target.points)[::20]
+    right, projections = free_space_violation(points_source, source, points_target, target, truth, tolerance=0.1)
+    assert right < 0.05 and projections > 10_000, (right, projections)  # 0.021 of 31,162 here
+    centre = points_target.mean(axis=0)
+    for degrees in (30, 180):
+        turn = np.eye(4)
+        turn[:3, :3] = rotation_about(np.array([0.0, 1.0, 0.0]), degrees)
+        turn[:3, 3] = centre - turn[:3, :3] @ centre
+        wrong, _ = free_space_violation(points_source, source, points_target, target, turn @ truth, tolerance=0.1)
+        assert wrong > 0.2, (degrees, wrong)  # 0.31 and 0.35 here
+    towards = np.eye(4)
+    towards[2, 3] = -0.5  # half a metre towards the target's first camera
+    wrong, _ = free_space_violation(points_source, source, points_target, target, towards @ truth, tolerance=0.1)
+    assert wrong > 0.5, wrong  # 0.79 here
+
+
+def test_register_reports_and_applies_the_free_space_test():
+    from rmbp_rs.pipeline import RegistrationConfig, register
+
+    source, target, _ = _kitchen_fragments()
+    result = register(source, target)
+    violation = result.parameters["free_space_violation"]
+    assert result.converged and 0 < violation < 0.05, (result.reason, violation)
+    assert result.parameters["free_space_projections"] > 1000
+    # A bound below the measured fraction: the same pose, now reported as not converged.
+    strict = register(source, target, config=RegistrationConfig(solve=SolveConfig(max_free_space=violation / 2)))
+    assert not strict.converged and "in front of the measured surface" in strict.reason
+    np.testing.assert_array_equal(strict.T_target_source, result.T_target_source)
+    off = register(source, target, config=RegistrationConfig(solve=SolveConfig(max_free_space=None)))
+    assert off.converged and off.parameters["free_space_violation"] == violation
+    # Bare clouds have no views: no test, and the figure says so.
+    bare = register(np.asarray(source.points), np.asarray(target.points))
+    assert bare.parameters["free_space_violation"] is None
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [("max_free_space", -0.1), ("max_free_space", 1.5), ("max_free_space", float("nan")), ("max_free_space", True),
+     ("free_space_tolerance_factor", 0.0), ("free_space_frames", 0), ("free_space_frames", 2.5)],
+)  # fmt: skip
+def test_free_space_settings_are_checked(field, value):
+    with pytest.raises(InvalidInputError, match=field):
+        SolveConfig(**{field: value})
+
+
+def test_free_space_test_with_unreadable_frames_names_the_side(tmp_path):
+    import dataclasses
+
+    from rmbp_rs.pipeline import register
+
+    source, target, _ = _kitchen_fragments()
+    moved = dataclasses.replace(target, sequence_dir=tmp_path)  # no frames there
+    with pytest.raises(InvalidInputError, match="target: the fragment's depth frames cannot be read"):
+        register(source, moved)

@@ -87,6 +87,12 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
         help=f"the verdict's planarity test: the supporting matches must extend F voxels out of one plane "
         f"(default {defaults.solve.min_thickness_factor:g}; none: off, e.g. for a scene that is one plane)",
     )  # fmt: skip
+    parser.add_argument(
+        "--max-free-space", type=_optional_number, default=defaults.solve.max_free_space, metavar="F|none",
+        help=f"the verdict's free-space test (RGB-D sequences and fragments only): at most this fraction of each cloud's "
+        f"projections into the other's depth frames may lie in space the camera saw empty "
+        f"(default {defaults.solve.max_free_space:g}; none: off)",
+    )  # fmt: skip
     parser.add_argument("--source-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a SOURCE sequence folder (B exclusive; fused by rmbp_rs.fragments.build_fragment)")
     parser.add_argument("--target-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a TARGET sequence folder (B exclusive)")
     parser.add_argument("--frames", type=_frames, nargs="+", default=None, metavar="A:B", help="frame ranges for sequence folders: one for both, or one for SOURCE then one for TARGET")
@@ -123,7 +129,12 @@ def run_register(args: argparse.Namespace) -> int:
         keypoints=KeypointConfig(method=args.keypoints, max_count=args.max_keypoints),
         descriptors=DescriptorConfig(kind=args.descriptor, mvdesc_weights=args.mvdesc_weights),
         filter=FilterConfig(method=args.filter),
-        solve=SolveConfig(method=args.solver, min_margin=args.min_margin, min_thickness_factor=args.min_thickness),
+        solve=SolveConfig(
+            method=args.solver,
+            min_margin=args.min_margin,
+            min_thickness_factor=args.min_thickness,
+            max_free_space=args.max_free_space,
+        ),
         refine=RefineConfig(icp=bool(args.icp)),
     )
     if args.frames is not None:

@@ -7,7 +7,7 @@ nests one per stage. Where each part lives:
 
     config.py       every stage's config, with every default and unit (DownsampleConfig ...
                     RegistrationConfig, DEFAULT_MIN_MARGIN,
-                    DEFAULT_MIN_THICKNESS_FACTOR)
+                    DEFAULT_MIN_THICKNESS_FACTOR, DEFAULT_MAX_FREE_SPACE)
     clouds.py       load_cloud, downsample, detect_keypoints
     descriptors.py  the DescriptorExtractor protocol, FPFH, the registry of descriptor kinds
                     (register_descriptor), compute_descriptors / compute_descriptor_sets
@@ -16,6 +16,7 @@ nests one per stage. Where each part lives:
                     filter_matches (RMBP or a baseline)
     solver.py       solve (RANSAC or FGR), keypoint_fitness, the runner-up behind the verdict
     refinement.py   refine (point-to-plane ICP)
+    visibility.py   free_space_violation, the verdict's free-space test (RGB-D views)
     results.py      each stage's result and RegistrationResult, inlier_mask
     registration.py register: the steps above, one after another
 
@@ -29,6 +30,7 @@ from typing import Any
 from rmbp_rs.formats import format_belief_match_file, read_3dmatch_log
 from rmbp_rs.pipeline.clouds import POINT_CLOUD_SUFFIXES, CloudLike, detect_keypoints, downsample, load_cloud
 from rmbp_rs.pipeline.config import (
+    DEFAULT_MAX_FREE_SPACE,
     DEFAULT_MIN_MARGIN,
     DEFAULT_MIN_THICKNESS_FACTOR,
     DescriptorConfig,
@@ -83,6 +85,7 @@ __all__ = [
     "RegistrationConfig",
     "RegistrationResult",
     "SolveConfig",
+    "DEFAULT_MAX_FREE_SPACE",
     "DEFAULT_MIN_MARGIN",
     "DEFAULT_MIN_THICKNESS_FACTOR",
     "SolveResult",

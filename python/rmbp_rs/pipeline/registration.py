@@ -16,9 +16,11 @@ from rmbp_rs.pipeline.clouds import CloudLike, detect_keypoints, downsample, loa
 from rmbp_rs.pipeline.config import RegistrationConfig
 from rmbp_rs.pipeline.descriptors import DescriptorExtractor, compute_descriptor_sets
 from rmbp_rs.pipeline.matching import filter_matches, match, unite_matches
+from rmbp_rs.pipeline.multiview import has_views
 from rmbp_rs.pipeline.refinement import _evaluate, refine
 from rmbp_rs.pipeline.results import RegistrationResult, SolveResult
 from rmbp_rs.pipeline.solver import _rows_in, _runner_up, keypoint_fitness, solve
+from rmbp_rs.pipeline.visibility import free_space_violation
 
 __all__ = ["register"]
 
@@ -312,6 +314,24 @@ def register(
             )
         T_target_source, fitness, inlier_rmse = refined.T_target_source, refined.fitness, refined.inlier_rmse
         parameters["refine_max_correspondence_distance"] = config.refine_distance
+
+    # 8. The free-space test, where both inputs carry their RGB-D views (pipeline/visibility.py).
+    parameters["free_space_violation"] = None
+    if has_views(source) and has_views(target):
+        with _timed(timings, "free_space"):
+            violation, projections = free_space_violation(
+                np.asarray(down_source.points), source, np.asarray(down_target.points), target, T_target_source,
+                tolerance=solve_config.free_space_tolerance_factor * voxel, num_frames=solve_config.free_space_frames,
+            )  # fmt: skip
+        parameters["free_space_violation"] = violation
+        parameters["free_space_projections"] = projections
+        if converged and solve_config.max_free_space is not None and violation > solve_config.max_free_space:
+            converged = False
+            reason = (
+                f"the pose puts {violation:.1%} of one cloud's projections into the other's depth frames in front "
+                f"of the measured surface (in space the camera saw empty; {projections} projections), above "
+                f"max_free_space = {solve_config.max_free_space:g}"
+            )
 
     timings["total"] = time.perf_counter() - start
     return RegistrationResult(
