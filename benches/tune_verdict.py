@@ -8,8 +8,9 @@ Renders the sequences into DIR (default /tmp/rmbp-tune; about 2.5 min once), run
 `rmbp bench registration` on them with the given methods into DIR/results and prints, per method,
 registration recall and verdict precision (right / converged), then each pair's margin and rival
 support for `ours` (the figures `SolveConfig.min_margin` and `rival_support_ratio` were chosen
-from) and the support thickness of every converged pose of `ours-no-verdict` (the figure
-`SolveConfig.min_thickness_factor` is checked against).
+from), the support thickness of every converged pose of `ours-no-verdict` (the figure
+`SolveConfig.min_thickness_factor` is checked against) and the free-space violation of every pose
+(`SolveConfig.max_free_space`'s figure: converged poses of `ours-no-free-space`, all of `ours-no-verdict`).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--work", default="/tmp/rmbp-tune")
     parser.add_argument("--seeds", default="1,2,3", help="room seeds (each rendered on both camera paths)")
-    parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-no-thickness,ours-no-verdict,ours-relative,ours-absolute,open3d-ransac-100k")
+    parser.add_argument("--methods", default="ours,ours-no-margin,ours-margin-0.3,ours-no-thickness,ours-no-free-space,ours-no-verdict,ours-relative,ours-absolute,open3d-ransac-100k")
     args = parser.parse_args()
     print(describe(("numpy", "rmbp_rs", "open3d-cpu")))
     from rmbp_rs.synthetic import render_sequence
@@ -61,6 +62,20 @@ def main() -> None:
         for right in (True, False):
             values = sorted(r["support_thickness"] / 0.05 for r in plain if r["success"] == right)
             print(f"  {'right' if right else 'wrong'} ({len(values)}): " + " ".join(f"{v:.2f}" for v in values))
+    # The free-space test's figure: the fraction of projections in front of the other fragment's
+    # measured surfaces, for every pose the other tests would call converged.
+    seen = [r for r in rows if r["method"] == "ours-no-free-space" and r.get("free_space_violation") is not None and r["converged"]]
+    if seen:
+        print("ours-no-free-space, converged poses: free-space violation (fraction of projections), sorted")
+        for right in (True, False):
+            values = sorted(r["free_space_violation"] for r in seen if r["success"] == right)
+            print(f"  {'right' if right else 'wrong'} ({len(values)}): " + " ".join(f"{v:.3f}" for v in values))
+    every = [r for r in rows if r["method"] == "ours-no-verdict" and r.get("free_space_violation") is not None]
+    if every:
+        print("ours-no-verdict, every pose: free-space violation, sorted")
+        for right in (True, False):
+            values = sorted(r["free_space_violation"] for r in every if r["success"] == right)
+            print(f"  {'right' if right else 'wrong'} ({len(values)}): " + " ".join(f"{v:.3f}" for v in values))
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import importlib
 import time
 from dataclasses import dataclass, field
 from importlib import metadata
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -121,6 +122,7 @@ def _ours(
     rigid_factor: float | None | str = "default",
     rival_support_ratio: float | None = None,
     min_thickness_factor: float | None | str = "default",
+    max_free_space: float | None | str = "default",
 ) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
@@ -136,13 +138,26 @@ def _ours(
             verdict["rival_support_ratio"] = rival_support_ratio
         if min_thickness_factor != "default":
             verdict["min_thickness_factor"] = min_thickness_factor
+        if max_free_space != "default":
+            verdict["max_free_space"] = max_free_space
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=filter_config,
             solve=SolveConfig(method=solver, **verdict),  # type: ignore[arg-type]
         )
         kp = (pair.keypoints_source, pair.keypoints_target)
-        result = register(*kp, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
+        # Fragments of an RGB-D sequence go in as Fragments (the shared keypoints and descriptors
+        # with them), as a user with fragments calls register: their depth frames are the
+        # free-space test's evidence, which no peer uses. 3DMatch fragments are clouds only.
+        # Reading them is reading the inputs, which no method's time includes (`input_seconds`).
+        clouds: tuple[Any, Any] = kp
+        start = time.perf_counter()
+        if pair.spec.kind == "sequence":
+            from rmbp_rs.bench.cases import _fragment
+
+            clouds = (_fragment(Path(pair.spec.folder), pair.spec.source, None), _fragment(Path(pair.spec.folder), pair.spec.target, None))
+        input_seconds = time.perf_counter() - start
+        result = register(*clouds, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
         return Estimate(
             T_target_source=result.T_target_source,
             converged=result.converged,
@@ -157,6 +172,8 @@ def _ours(
                 "chosen_keypoint_fitness": result.parameters.get("chosen_keypoint_fitness"),
                 "runner_up_keypoint_fitness": result.parameters.get("runner_up_keypoint_fitness"),
                 "support_thickness": result.parameters.get("support_thickness"),
+                "free_space_violation": result.parameters.get("free_space_violation"),
+                "input_seconds": input_seconds,
             },
         )
 
@@ -225,7 +242,11 @@ REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | 
     "ours-no-margin": (_ours(min_margin=None), None),
     "ours-margin-0.3": (_ours(min_margin=0.3, rival_support_ratio=0.85), None),
     "ours-no-thickness": (_ours(min_thickness_factor=None), None),
-    "ours-no-verdict": (_ours(min_margin=None, min_thickness_factor=None), None),
+    # The free-space test off, and at 0.05, the bound the generated tuning rooms suggested before
+    # any real pair was seen (the default, 0.15, was set after this harness's 7-Scenes rows).
+    "ours-no-free-space": (_ours(max_free_space=None), None),
+    "ours-free-space-0.05": (_ours(max_free_space=0.05), None),
+    "ours-no-verdict": (_ours(min_margin=None, min_thickness_factor=None, max_free_space=None), None),
     "ours-relative": (_ours(rigid_factor=None), None),
     "ours-absolute": (_ours(rigid_factor=1.5), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),

@@ -102,7 +102,8 @@ def _registration(task: dict[str, Any], row: dict[str, Any]) -> None:
     row.update(split=pair.spec.split, overlap=pair.spec.overlap, dataset=pair.spec.dataset)
     start = time.perf_counter()
     estimate = run(pair)
-    row["seconds"] = time.perf_counter() - start
+    # Reading a method's inputs (ours reads the RGB-D fragments) is not the method's time.
+    row["seconds"] = time.perf_counter() - start - float(estimate.extra.get("input_seconds", 0.0))
     putative = estimate.putative if estimate.putative is not None else pair.mutual
     labels = pair.labels(putative) if estimate.putative is not None else pair.is_true
     row.update(num_input=int(len(putative)), input_inlier_ratio=float(labels.mean()) if len(labels) else None)
