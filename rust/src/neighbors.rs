@@ -283,9 +283,10 @@ impl<'a> SiteTree<'a> {
     }
 
     /// [`SiteTree::scan_leaf`] into an empty list: every lane enters, so the lanes' keys are
-    /// selected and sorted at once instead of inserted one by one (the insertions' shifting was
-    /// most of a k-NN query's time: 8% less time for `rmbp` on 5k stress matches). Same list,
-    /// exactly. (The leaf and its sibling in one batch saved nothing: the sibling is often pruned.)
+    /// selected and sorted at once instead of inserted one by one (the insertions' shifting is
+    /// the hottest part of the leaf scans; this took 2-4% off `rmbp` on 5k stress matches). Same
+    /// list, exactly. (The leaf and its sibling in one batch saved nothing: the sibling is often
+    /// pruned; merging each later leaf's candidates in one pass was slower than inserting them.)
     fn scan_first_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
         debug_assert!(best.is_empty());
         let nd = &self.nodes[node];

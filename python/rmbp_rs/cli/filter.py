@@ -62,7 +62,6 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
 def _filter(args: argparse.Namespace) -> int:
     options = _options(args)
     start = time.perf_counter()
-    start = time.perf_counter()
     kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_ = (
         _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), options)
     )
