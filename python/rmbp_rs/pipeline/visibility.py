@@ -43,8 +43,9 @@ def free_space_violation(
     the depth for the sensor's noise), and the number of projections it was measured on.
 
     `points_*` are in their fragment's coordinates; `num_frames` frames of each fragment, evenly
-    spread over its frames, are used. A fragment's frames that cannot be read are an
-    `InvalidInputError` naming the side.
+    spread over its frames, are used. Where no point projects onto a measured pixel (no view
+    overlap) the fraction is 0: no evidence against the pose. A fragment's frames that cannot be
+    read are an `InvalidInputError` naming the side.
     """
     T = np.asarray(T_target_source, dtype=np.float64)
     T_source_target = np.asarray(np.linalg.inv(T), dtype=np.float64)
