@@ -1,6 +1,8 @@
 """Checks of one configuration value (an int, a number in an interval, a bool), each failure an
 `InvalidInputError` naming `owner.name` and quoting the value. No NumPy and no dataclasses, so that
-`rmbp filter` can check its options without them (their imports were most of its start-up)."""
+`rmbp filter` can check its options without them (their imports were most of its start-up). The
+engine configs (`rmbp_rs.config`) use these; the pipeline's stage configs keep their own wording
+in `rmbp_rs.pipeline._checks`."""
 
 from __future__ import annotations
 
