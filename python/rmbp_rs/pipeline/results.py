@@ -109,7 +109,10 @@ class RegistrationResult:
         parameters: the derived values the run used (voxel size, distances, radii, counts), and
             the verdict's figures: `"support_thickness"` (how far the supporting matches extend
             out of their best-fitting plane, `SolveConfig.min_thickness_factor`),
-            `"chosen_keypoint_fitness"`, `"runner_up_keypoint_fitness"`.
+            `"chosen_keypoint_fitness"`, `"runner_up_keypoint_fitness"`, and for inputs with RGB-D
+            views `"free_space_violation"` (the share of each cloud's projections into the
+            other's depth frames that lies in space the camera saw empty, the larger direction;
+            `None` for bare clouds; `SolveConfig.max_free_space`) with `"free_space_projections"`.
         config: the configuration used.
         margin: how clearly the evidence singles out the pose: `(f_best - f_runner_up) / f_best`
             with f the keypoint fitness of the chosen pose and of the best pose of a different
