@@ -318,3 +318,24 @@ def test_free_space_test_with_unreadable_frames_names_the_side(tmp_path):
     moved = dataclasses.replace(target, sequence_dir=tmp_path)  # no frames there
     with pytest.raises(InvalidInputError, match="target: the fragment's depth frames cannot be read"):
         register(source, moved)
+
+
+def test_a_rival_through_the_free_space_is_no_rival():
+    # 7-Scenes 950->650 (10-30% overlap): RANSAC's runner-up of another basin fits the keypoints
+    # almost as well (margin 0.32 < 0.5) but puts 44% of the projections in observed free space.
+    # It is dismissed, so the right pose converges; without the free-space test the margin test
+    # gives the right pose up.
+    from conftest import require_data
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth
+    from rmbp_rs.pipeline import RegistrationConfig, register
+    from rmbp_rs.stress import pose_errors
+
+    data = require_data("7scenes-redkitchen")
+    source, target = build_fragment(data, (950, 1000)), build_fragment(data, (650, 700))
+    result = register(source, target)
+    rotation, translation = pose_errors(result.T_target_source, fragment_ground_truth(target, source))
+    assert result.converged and rotation < 10 and translation < 0.3, (result.reason, rotation, translation)
+    assert result.margin < SolveConfig().min_margin
+    assert result.parameters["runner_up_free_space_violation"] > SolveConfig().max_free_space
+    blind = register(source, target, config=RegistrationConfig(solve=SolveConfig(max_free_space=None)))
+    assert not blind.converged and "does not single out one pose" in blind.reason

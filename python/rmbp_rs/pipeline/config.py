@@ -278,7 +278,14 @@ class SolveConfig:
             than the earlier 0.85) were chosen after the harness had shown a wrong 10-30% pose at
             margin 0.41 and a right pose above 30% with a rival of 0.91x its support (margin
             0.085, which the 7-Scenes recall test needs converged), so those pairs do not measure
-            these two choices held out (`benches/REPORT.md` says so).
+            these two choices held out (`benches/REPORT.md` says so). With RGB-D views and the
+            free-space test on, a runner-up that fails that test (`max_free_space`) is no rival: a
+            pose that puts a cloud through the other's observed free space is not an alternative
+            explanation of the data (`parameters["runner_up_free_space_violation"]`). On the 180
+            room pairs that keeps the 2 right poses the margin test gave up (165 right of 168
+            converged, against 163 of 166), with the same 3 wrong ones; it was added after the
+            harness had shown a right 10-30% pose (`950->650`) given up to a rival that violates
+            the free space by 44%.
         rival_support_ratio: a hypothesis of another basin competes (is a runner-up) only when
             RANSAC found at least this fraction of the chosen pose's support for it. 1.0: only a
             rival that RANSAC itself would not rank below the chosen pose makes the evidence

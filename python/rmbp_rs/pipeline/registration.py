@@ -273,7 +273,15 @@ def register(
         fitness, inlier_rmse = _evaluate(down_source, down_target, T_target_source, distance)
     converged = solved.num_inliers >= min_inliers
     reason = None
-    if converged and margin is not None and solve_config.min_margin is not None and margin < solve_config.min_margin:
+    views = has_views(source) and has_views(target)
+    ambiguous = converged and margin is not None and solve_config.min_margin is not None and margin < solve_config.min_margin
+    if ambiguous and views and solve_config.max_free_space is not None and T_runner_up is not None:
+        # A rival counts only if it is physically possible: one that puts a cloud through the
+        # other's observed free space is no alternative explanation of the data.
+        rival_violation, _ = _free_space(source, target, down_source, down_target, T_runner_up, solve_config, voxel)
+        parameters["runner_up_free_space_violation"] = rival_violation
+        ambiguous = rival_violation <= solve_config.max_free_space
+    if ambiguous:
         converged = False
         reason = (
             f"the evidence does not single out one pose: the best pose's keypoint fitness "
@@ -317,12 +325,9 @@ def register(
 
     # 8. The free-space test, where both inputs carry their RGB-D views (pipeline/visibility.py).
     parameters["free_space_violation"] = None
-    if has_views(source) and has_views(target):
+    if views:
         with _timed(timings, "free_space"):
-            violation, projections = free_space_violation(
-                np.asarray(down_source.points), source, np.asarray(down_target.points), target, T_target_source,
-                tolerance=solve_config.free_space_tolerance_factor * voxel, num_frames=solve_config.free_space_frames,
-            )  # fmt: skip
+            violation, projections = _free_space(source, target, down_source, down_target, T_target_source, solve_config, voxel)
         parameters["free_space_violation"] = violation
         parameters["free_space_projections"] = projections
         if converged and solve_config.max_free_space is not None and violation > solve_config.max_free_space:
@@ -368,6 +373,16 @@ def _descriptor_sets(name: str, given: Any, rows: int) -> list[NDArray[np.float3
             raise InvalidInputError(f"{label}: expected {rows} rows like the keypoints, got shape {desc.shape}")
         out.append(desc)
     return out
+
+
+def _free_space(
+    source: Any, target: Any, down_source: Any, down_target: Any, T_target_source: NDArray[np.float64], solve_config: Any, voxel: float
+) -> tuple[float, int]:
+    """`free_space_violation` of a pose on the downsampled clouds, with the solve config's settings."""
+    return free_space_violation(
+        np.asarray(down_source.points), source, np.asarray(down_target.points), target, T_target_source,
+        tolerance=solve_config.free_space_tolerance_factor * voxel, num_frames=solve_config.free_space_frames,
+    )  # fmt: skip
 
 
 def _thickness(points: NDArray[np.float64]) -> float:

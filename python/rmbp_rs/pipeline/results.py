@@ -112,7 +112,8 @@ class RegistrationResult:
             `"chosen_keypoint_fitness"`, `"runner_up_keypoint_fitness"`, and for inputs with RGB-D
             views `"free_space_violation"` (the share of each cloud's projections into the
             other's depth frames that lies in space the camera saw empty, the larger direction;
-            `None` for bare clouds; `SolveConfig.max_free_space`) with `"free_space_projections"`.
+            `None` for bare clouds; `SolveConfig.max_free_space`) with `"free_space_projections"`,
+            and `"runner_up_free_space_violation"` where a runner-up was checked (`min_margin`).
         config: the configuration used.
         margin: how clearly the evidence singles out the pose: `(f_best - f_runner_up) / f_best`
             with f the keypoint fitness of the chosen pose and of the best pose of a different
