@@ -323,7 +323,8 @@ class SolveConfig:
             the 7-Scenes verdict figures of `benches/REPORT.md` tuned-on for this test (its
             `ours-free-space-0.05` rows are the held-out choice, shown beside). On the rooms,
             0.15 gives 163 right of 166 converged (the three wrong ones violate 0.049, 0.099 and
-            0.121), against 163 of 171 without the test. `None`: no test (the fraction is still
+            0.121), against 163 of 171 without the test; 165 of 168 with the margin test's rival
+            rule (see `min_margin`). `None`: no test (the fraction is still
             reported). Bare clouds have no views: no test, and the parameter is `None`. Cost:
             reading 2 x `free_space_frames` depth images, about 0.03 s.
         free_space_tolerance_factor: how far in front of a measured surface (in voxel sizes, plus
