@@ -18,6 +18,7 @@ pixel, is not a violation.
 from __future__ import annotations
 
 import functools
+import os
 from typing import Any
 
 import numpy as np
@@ -68,7 +69,7 @@ def _one_way(
     depth_max = float(getattr(fragment, "depth_max", np.inf))
     try:
         sequence = _sequence(str(fragment.sequence_dir), float(fragment.depth_scale))
-        depths = [_nearest_of_neighbourhood(sequence.depth(int(fragment.frame_ids[k]))) for k in picks]
+        depths = [_frame_depth(sequence, int(fragment.frame_ids[k])) for k in picks]
     except (InvalidInputError, OSError) as error:
         raise InvalidInputError(f"{side}: the fragment's depth frames cannot be read for the free-space test: {error}") from error
     mapped = points @ T_fragment_points[:3, :3].T + T_fragment_points[:3, 3]
@@ -98,6 +99,20 @@ def _sequence(folder: str, depth_scale: float) -> Any:
     from rmbp_rs.sequence import RGBDSequence
 
     return RGBDSequence.open(folder, depth_scale=depth_scale)
+
+
+def _frame_depth(sequence: Any, frame_id: int) -> NDArray[np.float32]:
+    """The frame's depth, nearest of each 3 x 3 neighbourhood, read once per file version: a
+    registration whose margin test checks a runner-up reads the same frames twice."""
+    stat = os.stat(sequence.depth_path(frame_id))
+    return _frame_depth_cached(sequence, frame_id, stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=12)
+def _frame_depth_cached(sequence: Any, frame_id: int, mtime_ns: int, size: int) -> NDArray[np.float32]:
+    depth = _nearest_of_neighbourhood(sequence.depth(frame_id))
+    depth.setflags(write=False)
+    return depth
 
 
 def _nearest_of_neighbourhood(depth: NDArray[np.float32]) -> NDArray[np.float32]:
