@@ -16,7 +16,8 @@ from test_rmbp import room_matches
 
 
 def oracle(ps: np.ndarray, pt: np.ndarray, prior: np.ndarray | None = None, iterations: int = 20, threshold: float = 0.45):
-    """The authors' graph and BP as DESIGN.md lists the steps, by brute force (no duplicates)."""
+    """The authors' graph and BP as DESIGN.md lists the steps, by brute force (repeated points
+    are other points at distance 0, ties by index)."""
     n = len(ps)
     k = min(5, max(1, n // 100))
     l = int(np.clip(n // 50, 100, 500))
@@ -83,6 +84,21 @@ def test_authors_preset_equals_the_oracle(ratio):
     assert result.iterations == 20
 
 
+def test_authors_preset_equals_the_oracle_with_repeated_points(rng):
+    # Repeated rows, as the authors' published stress files have (82 of 750 rows at 1/4, the
+    # first 150 true matches among them): every row stays a node, ties broken by index.
+    m = room_matches(1 / 4, seed=3)
+    ps, pt = m.points_source[:600].copy(), m.points_target[:600].copy()
+    copies = rng.choice(600, 60, replace=False)
+    ps[copies[:30]], pt[copies[:30]] = ps[copies[30:]], pt[copies[30:]]  # whole rows repeated
+    ps[copies[40:50]] = ps[copies[50:]]  # a source point repeated with another target
+    result = rmbp_rs.rmbp(ps, pt, config=RMBPConfig.authors())
+    belief, kept, n_compatible, n_incompatible = oracle(ps, pt)
+    assert (result.num_compatible, result.num_incompatible) == (n_compatible, n_incompatible)
+    np.testing.assert_allclose(result.belief, belief, atol=1e-5)
+    np.testing.assert_array_equal(result.inliers, kept)
+
+
 def test_authors_preset_with_priors_equals_the_oracle(rng):
     m = room_matches(1 / 4, seed=2)
     ps, pt = m.points_source[:400], m.points_target[:400]
@@ -107,10 +123,6 @@ def test_authors_preset_keeps_true_matches(demo_pair):
 def test_authors_preset_input_rules(rng):
     with pytest.raises(InvalidInputError, match="authors' program refuses fewer"):
         rmbp_rs.rmbp(rng.random((100, 3)), rng.random((100, 3)), config=RMBPConfig.authors())
-    points = rng.random((300, 3))
-    points[7] = points[3]  # a repeated source point: dropped, as the authors' program does
-    result = rmbp_rs.rmbp(points, rng.random((300, 3)), config=RMBPConfig.authors())
-    assert result.belief[7] == 0.0 and not result.inliers[7]
     with pytest.raises(InvalidInputError, match="algorithm"):
         RMBPConfig(algorithm="paper")
 

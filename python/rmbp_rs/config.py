@@ -106,8 +106,9 @@ class RMBPConfig:
         """The authors' published RMBP (zlthinker/RMBP's command line; the graph and BP steps of
         `rust/src/authors.rs`): one round, one-directional k-NN lists, k = min(5, 1% of N),
         l = clamp(2% of N, 100, 500), caps 10 / 50, lambda from Simon's condition, 20 sweeps,
-        belief >= 0.45. It refuses 100 matches or fewer and drops matches that repeat a point.
-        Only `k`, `l`, the caps, `max_iterations` and `belief_threshold` apply to it."""
+        belief >= 0.45. It refuses 100 matches or fewer; matches that repeat a point stay nodes
+        (each other's nearest), which is how it keeps the authors' program's 149 matches on their
+        published 1/4 stress file. Only `k`, `l`, the caps, `max_iterations` and `belief_threshold` apply to it."""
         return cls(k=None, l=None, max_compatible=10, max_incompatible=50, max_iterations=20, belief_threshold=0.45,
                    cascade=False, refine_rounds=0, rigid_tolerance=None, algorithm="authors")
 

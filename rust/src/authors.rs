@@ -20,14 +20,15 @@
 //!
 //! Defaults as the authors' command line: k = min(5, 1% of N) (at least 1), l = clamp(2% of N,
 //! 100, 500), caps 10 and 50, 20 iterations, threshold 0.45. Like their program it refuses 100
-//! matches or fewer and drops matches that repeat an earlier match's point in either cloud
-//! (belief 0, not kept). Unlike their program (whose parallel message loop races) it is exactly
-//! repeatable.
+//! matches or fewer. Matches that repeat a point are nodes like any other: on the authors'
+//! published stress file at 1/4 (750 rows, 82 of them repeating a point) this keeps their
+//! program's 149 matches only so. Unlike their program (whose parallel message loop races) it is
+//! exactly repeatable.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
 use crate::error::check_finite;
 use crate::graph::MatchGraph;
-use crate::neighbors::{Sites, SiteTree};
+use crate::neighbors::SiteTree;
 use crate::rmbp::RmbpResult;
 use crate::{EngineError, Point3};
 use rayon::prelude::*;
@@ -63,21 +64,6 @@ fn invalid(name: &'static str, value: impl std::fmt::Display, expected: &str) ->
     EngineError::OutOfRange { name, value: value.to_string(), expected: expected.to_string() }
 }
 
-/// The first index of each distinct point (matches repeating an earlier point are dropped).
-fn first_occurrences(points: &[Point3]) -> Vec<bool> {
-    let sites = Sites::new(points);
-    let mut seen = vec![false; sites.len()];
-    sites
-        .site_of
-        .iter()
-        .map(|&s| {
-            let first = !seen[s as usize];
-            seen[s as usize] = true;
-            first
-        })
-        .collect()
-}
-
 /// Per point: its `l - 1` nearest other points, (distance, index) order.
 fn neighbour_lists(points: &[Point3], l: usize) -> Vec<Vec<u32>> {
     let tree = SiteTree::new(points);
@@ -91,7 +77,7 @@ fn neighbour_lists(points: &[Point3], l: usize) -> Vec<Vec<u32>> {
         .collect()
 }
 
-/// The authors' RMBP graph (steps 1-4 of the module doc) over distinct matches.
+/// The authors' RMBP graph (steps 1-4 of the module doc) over all matches.
 pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usize, l: usize, max_compatible: usize, max_incompatible: usize) -> MatchGraph {
     let n = points_source.len();
     let list_s = neighbour_lists(points_source, l);
@@ -163,33 +149,29 @@ pub fn authors_rmbp(
     if !(0.0..=1.0).contains(&config.belief_threshold) {
         return Err(invalid("belief_threshold", config.belief_threshold, "a number in [0, 1]"));
     }
-    let keep: Vec<bool> = first_occurrences(points_source).into_iter().zip(first_occurrences(points_target)).map(|(a, b)| a && b).collect();
-    let rows: Vec<u32> = (0..n as u32).filter(|&i| keep[i as usize]).collect();
-    let m = rows.len();
-    if m < MIN_MATCHES {
+    if n < MIN_MATCHES {
         return Err(EngineError::Shape {
             name: "points_source",
-            expected: format!("more than {} matches with distinct points (the authors' program refuses fewer)", MIN_MATCHES - 1),
-            actual: format!("{m} of {n}"),
+            expected: format!("more than {} matches (the authors' program refuses fewer)", MIN_MATCHES - 1),
+            actual: format!("({n}, 3)"),
         });
     }
-    let k = config.k.unwrap_or((m / 100).clamp(1, 5));
-    let l = config.l.unwrap_or((m / 50).clamp(100, 500));
-    if k == 0 || k >= l || l > m {
-        return Err(invalid("k", format!("{k} (l = {l})"), &format!("1 <= k < l <= {m}")));
+    let k = config.k.unwrap_or((n / 100).clamp(1, 5));
+    let l = config.l.unwrap_or((n / 50).clamp(100, 500));
+    if k == 0 || k >= l || l > n {
+        return Err(invalid("k", format!("{k} (l = {l})"), &format!("1 <= k < l <= {n}")));
     }
-    let ps: Vec<Point3> = rows.iter().map(|&i| points_source[i as usize]).collect();
-    let pt: Vec<Point3> = rows.iter().map(|&i| points_target[i as usize]).collect();
-    let graph = authors_graph(&ps, &pt, k, l, config.max_compatible, config.max_incompatible);
+    // Every row is its own node, repeated points included (they are each other's nearest, at
+    // distance 0, ties by index). Dropping the matches that repeat a point, as an earlier reading
+    // did, left 668 of the 750 rows of the authors' published 1/4 file and kept 89 where their
+    // program keeps 149; on all rows this graph keeps those 149 (146 true).
+    let graph = authors_graph(points_source, points_target, k, l, config.max_compatible, config.max_incompatible);
     let lambda = simon_lambda(graph.max_degree);
-    let unary: Vec<f64> = rows.iter().map(|&i| unary_log_odds(prior.map_or(0.5, |p| p[i as usize]))).collect();
+    let unary: Vec<f64> = (0..n).map(|i| unary_log_odds(prior.map_or(0.5, |p| p[i]))).collect();
     // tolerance 0: every sweep runs, as in the authors' program.
     let out = belief_propagation(&graph, &unary, &BpOptions { lambda, max_iterations: config.iterations, tolerance: 0.0 });
-    let mut belief = vec![0.0; n];
-    for (r, &i) in rows.iter().enumerate() {
-        belief[i as usize] = out.belief[r];
-    }
-    let inliers = (0..n).map(|i| keep[i] && belief[i] >= config.belief_threshold).collect();
+    let belief = out.belief;
+    let inliers = belief.iter().map(|&b| b >= config.belief_threshold).collect();
     Ok(RmbpResult {
         belief,
         inliers,
@@ -227,15 +209,19 @@ mod tests {
     }
 
     #[test]
-    fn refuses_small_inputs_and_drops_repeats() {
+    fn refuses_small_inputs_and_keeps_repeats_as_nodes() {
         let mut rng = Rng::new(3);
         let ps: Vec<Point3> = (0..100).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
         let err = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap_err();
         assert_eq!(err.argument(), "points_source");
         let mut ps: Vec<Point3> = (0..300).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
         ps[5] = ps[4];
+        // Repeated rows are each other's nearest (distance 0), so a repeated true match supports
+        // itself, as in the authors' program.
+        let lists = neighbour_lists(&ps, 100);
+        assert_eq!(lists[4][0], 5);
+        assert_eq!(lists[5][0], 4);
         let out = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap();
-        assert_eq!(out.belief[5], 0.0);
-        assert!(!out.inliers[5]);
+        assert!(out.belief[4] > 0.5 && out.belief[5] > 0.5 && out.inliers[5]);
     }
 }
