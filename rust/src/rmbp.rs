@@ -152,8 +152,9 @@ pub struct RmbpResult {
 ///
 /// With `cascade`, while more than `cascade_min_matches` matches remain, a *halving* round (with
 /// `cascade_k` and `cascade_max_incompatible`) keeps the `max(ceil(n / 2), cascade_min_matches)`
-/// matches of highest belief (a group of equal beliefs at the cut is kept or dropped whole, so the
-/// choice does not depend on the input order) and the next round rebuilds the
+/// matches of highest belief (a group of equal beliefs at the cut is kept or dropped whole,
+/// whichever lands nearer that target without going below the floor, so the choice does not
+/// depend on the input order) and the next round rebuilds the
 /// graph on them alone, so the outliers thin out and the inliers' neighbourhoods fill with
 /// inliers. If more matches than that are above the threshold (many inliers), the cascade stops
 /// halving. The *deciding* round (the usual k and caps) keeps `belief >= belief_threshold`;
@@ -277,7 +278,21 @@ pub fn rmbp(
         let cut = out.belief[order[target - 1]];
         let with_ties = order.iter().take_while(|&&pos| out.belief[pos] >= cut).count();
         let without_ties = order.iter().take_while(|&&pos| out.belief[pos] > cut).count();
-        let keep = if with_ties < m || without_ties < 2 { with_ties } else { without_ties };
+        // A large tie at the cut is usually the matches without evidence (no edge, belief = prior):
+        // keeping them whole kept 94% of a round of 76,800 matches on ~3,500 repeated points (the
+        // authors' kind of outliers, random points of each cloud), so the cascade ran 40 rounds
+        // instead of 2 (51 s against 4.2 s). Dropping the group instead is taken when that lands
+        // nearer the target and leaves at least the cascade's floor of matches above it. On the
+        // 3DMatch demo pair's stress sets (uniform and cloud outliers, 1/64..1/512, 3 seeds) IP
+        // and IR moved by at most 0.06 either way, and 1/512 with cloud outliers took 2.5-3.5 s
+        // instead of 11 s.
+        let keep = if without_ties >= config.cascade_min_matches.max(2) && without_ties.abs_diff(target) < with_ties.abs_diff(target) {
+            without_ties
+        } else if with_ties < m || without_ties < 2 {
+            with_ties
+        } else {
+            without_ties
+        };
         if keep >= m {
             // Nothing can be cut without splitting a tie: the next round decides on all of them.
             deciding = true;
