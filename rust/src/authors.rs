@@ -28,7 +28,7 @@
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
 use crate::error::check_finite;
 use crate::graph::MatchGraph;
-use crate::neighbors::SiteTree;
+use crate::neighbors::{dist2, key, SiteTree};
 use crate::rmbp::RmbpResult;
 use crate::{EngineError, Point3};
 use rayon::prelude::*;
@@ -64,31 +64,43 @@ fn invalid(name: &'static str, value: impl std::fmt::Display, expected: &str) ->
     EngineError::OutOfRange { name, value: value.to_string(), expected: expected.to_string() }
 }
 
-/// Per point: its `l - 1` nearest other points, (distance, index) order.
-fn neighbour_lists(points: &[Point3], l: usize) -> Vec<Vec<u32>> {
+/// Per point: its `k` nearest other points in (distance, index) order, and the key (squared
+/// distance, index) of its `(l - 1)`-th, the last of its l-list: `j` is in `i`'s l-list exactly
+/// when `key(d2(i, j), j)` is at most that. (Storing the lists took 38 MB per cloud at 19,350
+/// matches, and keeping them sorted while searching took 5.7 of the 7.0 s.)
+fn neighbour_summaries(points: &[Point3], k: usize, l: usize) -> (Vec<Vec<u32>>, Vec<u128>) {
     let tree = SiteTree::new(points);
     points
         .par_iter()
         .enumerate()
-        .map_init(Vec::new, |scratch, (i, p)| {
-            tree.nearest_other(p, i as u32, l - 1, scratch);
-            scratch.iter().map(|&(_, j)| j).collect()
+        .map_init(Vec::new, |keys, (i, p)| {
+            tree.nearest_keys_unsorted(p, i as u32, l - 1, keys);
+            let last = keys.iter().copied().max().unwrap_or(0);
+            let k = k.min(keys.len());
+            if k > 0 && k < keys.len() {
+                keys.select_nth_unstable(k - 1);
+            }
+            let first = &mut keys[..k];
+            first.sort_unstable();
+            (first.iter().map(|&key| key as u32).collect(), last)
         })
-        .collect()
+        .unzip()
 }
 
 /// The authors' RMBP graph (steps 1-4 of the module doc) over all matches.
 pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usize, l: usize, max_compatible: usize, max_incompatible: usize) -> MatchGraph {
     let n = points_source.len();
-    let list_s = neighbour_lists(points_source, l);
-    let list_t = neighbour_lists(points_target, l);
+    let t0 = std::time::Instant::now();
+    let (near_s, last_s) = neighbour_summaries(points_source, k, l);
+    let (near_t, last_t) = neighbour_summaries(points_target, k, l);
+    let t_lists = t0.elapsed();
     let mut compatible: Vec<(u32, u32)> = Vec::new();
     let mut incompatible: Vec<(u32, u32)> = Vec::new();
     for i in 0..n {
-        let first_s: &[u32] = &list_s[i][..k.min(list_s[i].len())];
-        let first_t: &[u32] = &list_t[i][..k.min(list_t[i].len())];
-        let in_s: HashSet<u32> = list_s[i].iter().copied().collect();
-        let in_t: HashSet<u32> = list_t[i].iter().copied().collect();
+        let first_s: &[u32] = &near_s[i];
+        let first_t: &[u32] = &near_t[i];
+        let in_s = |j: &u32| key(dist2(&points_source[i], &points_source[*j as usize]), *j) <= last_s[i];
+        let in_t = |j: &u32| key(dist2(&points_target[i], &points_target[*j as usize]), *j) <= last_t[i];
         let mut both: Vec<u32> = first_s.iter().copied().filter(|j| first_t.contains(j)).collect();
         both.sort_unstable();
         for &j in both.iter().take(max_compatible) {
@@ -99,7 +111,7 @@ pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usiz
         union.dedup();
         let contradicted = union
             .into_iter()
-            .filter(|j| (first_s.contains(j) && !in_t.contains(j)) || (first_t.contains(j) && !in_s.contains(j)));
+            .filter(|j| (first_s.contains(j) && !in_t(j)) || (first_t.contains(j) && !in_s(j)));
         for j in contradicted.take(max_incompatible) {
             incompatible.push((i as u32, j));
         }
@@ -114,6 +126,9 @@ pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usiz
                 edges.push((a, b, kind));
             }
         }
+    }
+    if crate::profile::profiling() {
+        eprintln!("authors graph n={n} k={k} l={l}: lists {:.2} ms, edges {:.2} ms", t_lists.as_secs_f64() * 1e3, (t0.elapsed() - t_lists).as_secs_f64() * 1e3);
     }
     let mut graph = MatchGraph::from_edges(n, &edges);
     graph.num_compatible = edges.iter().filter(|e| e.2).count();
@@ -202,10 +217,25 @@ mod tests {
     }
 
     #[test]
-    fn neighbour_lists_match_brute_force() {
+    fn neighbour_summaries_match_brute_force() {
         let mut rng = Rng::new(7);
-        let pts: Vec<Point3> = (0..400).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
-        assert_eq!(neighbour_lists(&pts, 100), brute_lists(&pts, 100));
+        let mut pts: Vec<Point3> = (0..400).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
+        // Repeated points and a grid of exact distance ties, as the authors' files have.
+        for i in 0..40 {
+            pts[300 + i] = pts[i];
+        }
+        for i in 0..27 {
+            pts[350 + i] = [(i % 3) as f64 * 0.01, (i / 3 % 3) as f64 * 0.01, (i / 9) as f64 * 0.01];
+        }
+        for &(k, l) in &[(5usize, 100usize), (1, 2), (5, 400)] {
+            let brute = brute_lists(&pts, l);
+            let (near, last) = neighbour_summaries(&pts, k, l);
+            for i in 0..pts.len() {
+                assert_eq!(near[i], brute[i][..k]);
+                let j = *brute[i].last().unwrap();
+                assert_eq!(last[i], key(dist2(&pts[i], &pts[j as usize]), j), "point {i}, k {k}, l {l}");
+            }
+        }
     }
 
     #[test]
@@ -218,9 +248,9 @@ mod tests {
         ps[5] = ps[4];
         // Repeated rows are each other's nearest (distance 0), so a repeated true match supports
         // itself, as in the authors' program.
-        let lists = neighbour_lists(&ps, 100);
-        assert_eq!(lists[4][0], 5);
-        assert_eq!(lists[5][0], 4);
+        let (near, _) = neighbour_summaries(&ps, 5, 100);
+        assert_eq!(near[4][0], 5);
+        assert_eq!(near[5][0], 4);
         let out = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap();
         assert!(out.belief[4] > 0.5 && out.belief[5] > 0.5 && out.inliers[5]);
     }

@@ -253,7 +253,28 @@ impl<'a> SiteTree<'a> {
             let nd = &self.nodes[node];
             node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
         }
-        self.climb(node, query, exclude, m, out);
+        self.climb(node, query, exclude, &mut Sorted { best: out, m });
+    }
+
+    /// The `m` nearest positions to `query` other than index `exclude`, as [`key`]s in no
+    /// particular order: the same set as [`SiteTree::nearest_keys`], for large `m` (the authors'
+    /// l = 100..500 lists), where keeping the list sorted while searching costs O(m) per
+    /// insertion. Candidates go into a buffer that is cut back to the best `m` by one selection
+    /// whenever it holds `2 m` (amortised O(1) per candidate); until the first cut nothing is
+    /// pruned, and after it the bound is the m-th key of the last cut (never below the true one).
+    pub fn nearest_keys_unsorted(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {
+        out.clear();
+        if m == 0 || self.nodes.is_empty() {
+            return;
+        }
+        let mut node = 0usize;
+        while self.nodes[node].left != u32::MAX {
+            let nd = &self.nodes[node];
+            node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
+        }
+        let mut lazy = Lazy { buf: out, m, bound: u128::MAX };
+        self.climb(node, query, exclude, &mut lazy);
+        lazy.cut();
     }
 
     /// [`SiteTree::nearest_keys`] for the tree's own point at tree position `t`, excluding it
@@ -261,22 +282,22 @@ impl<'a> SiteTree<'a> {
     fn nearest_keys_of(&self, t: usize, m: usize, out: &mut Vec<u128>) {
         out.clear();
         if m > 0 {
-            self.climb(self.leaf_of[t] as usize, &self.pts[t], self.ids[t], m, out);
+            self.climb(self.leaf_of[t] as usize, &self.pts[t], self.ids[t], &mut Sorted { best: out, m });
         }
     }
 
     /// Scans `leaf`, then climbs to the root, searching each ancestor's other child: every node
     /// off that path is in one of those subtrees, and the nearest ones come first.
-    fn climb(&self, leaf: usize, q: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {
-        self.scan_first_leaf(leaf, q, exclude, m, out);
+    fn climb<C: Candidates>(&self, leaf: usize, q: &Point3, exclude: u32, out: &mut C) {
+        out.start(self, leaf, q, exclude);
         let mut node = leaf;
         while self.parent[node] != u32::MAX {
             let up = &self.nodes[self.parent[node] as usize];
             let other = if up.left as usize == node { up.right } else { up.left } as usize;
             // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
             // smaller index.
-            if out.len() < m || self.box_dist2(other, q) <= unkey(out[out.len() - 1]).0 {
-                self.search(other, q, exclude, m, out);
+            if self.box_dist2(other, q) <= out.worst_d2() {
+                self.search(other, q, exclude, out);
             }
             node = self.parent[node] as usize;
         }
@@ -311,7 +332,7 @@ impl<'a> SiteTree<'a> {
     }
 
     #[inline]
-    fn scan_leaf(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
+    fn scan_leaf<C: Candidates>(&self, node: usize, q: &Point3, exclude: u32, best: &mut C) {
         let nd = &self.nodes[node];
         let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
         // All LEAF lanes at once (the padding makes that safe), in dist2's x, y, z order so the
@@ -322,7 +343,7 @@ impl<'a> SiteTree<'a> {
             let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
             d2[l] = dx * dx + dy * dy + dz * dz;
         }
-        let worst = if best.len() == m { unkey(best[m - 1]).0 } else { f64::INFINITY };
+        let worst = best.worst_d2();
         // The lanes that can enter the list, as a bit mask (branch-free); offer() rejects the ones
         // that a closer point offered before them has pushed out.
         let mut mask = 0u32;
@@ -334,7 +355,7 @@ impl<'a> SiteTree<'a> {
             mask &= mask - 1;
             let id = self.ids[lo + l];
             if id != exclude {
-                offer(best, m, key(d2[l], id));
+                best.offer(key(d2[l], id));
             }
         }
     }
@@ -351,10 +372,10 @@ impl<'a> SiteTree<'a> {
         d2
     }
 
-    fn search(&self, node: usize, q: &Point3, exclude: u32, m: usize, best: &mut Vec<u128>) {
+    fn search<C: Candidates>(&self, node: usize, q: &Point3, exclude: u32, best: &mut C) {
         let nd = &self.nodes[node];
         if nd.left == u32::MAX {
-            self.scan_leaf(node, q, exclude, m, best);
+            self.scan_leaf(node, q, exclude, best);
             return;
         }
         let (a, b) = (nd.left as usize, nd.right as usize);
@@ -362,18 +383,100 @@ impl<'a> SiteTree<'a> {
         let (first, d1, second, d2) = if da <= db { (a, da, b, db) } else { (b, db, a, da) };
         // `<=`: a box exactly as far as the current m-th candidate may hold a tie with a
         // smaller index.
-        if best.len() < m || d1 <= unkey(best[best.len() - 1]).0 {
-            self.search(first, q, exclude, m, best);
+        if d1 <= best.worst_d2() {
+            self.search(first, q, exclude, best);
         }
-        if best.len() < m || d2 <= unkey(best[best.len() - 1]).0 {
-            self.search(second, q, exclude, m, best);
+        if d2 <= best.worst_d2() {
+            self.search(second, q, exclude, best);
         }
+    }
+}
+
+/// The candidate list a search fills: the bound a point must not exceed to enter, and entry.
+trait Candidates {
+    /// Squared distance beyond which nothing can enter (`+inf` while the list is not full).
+    fn worst_d2(&self) -> f64;
+    /// Offers one candidate.
+    fn offer(&mut self, k: u128);
+    /// The first leaf of a search.
+    fn start(&mut self, tree: &SiteTree<'_>, leaf: usize, q: &Point3, exclude: u32);
+}
+
+/// The ascending list of at most `m` keys ([`SiteTree::nearest_keys`]).
+struct Sorted<'b> {
+    best: &'b mut Vec<u128>,
+    m: usize,
+}
+
+impl Candidates for Sorted<'_> {
+    #[inline]
+    fn worst_d2(&self) -> f64 {
+        if self.best.len() < self.m {
+            f64::INFINITY
+        } else {
+            unkey(self.best[self.m - 1]).0
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, k: u128) {
+        offer(self.best, self.m, k)
+    }
+
+    #[inline]
+    fn start(&mut self, tree: &SiteTree<'_>, leaf: usize, q: &Point3, exclude: u32) {
+        tree.scan_first_leaf(leaf, q, exclude, self.m, self.best);
+    }
+}
+
+/// The unsorted buffer of [`SiteTree::nearest_keys_unsorted`].
+struct Lazy<'b> {
+    buf: &'b mut Vec<u128>,
+    m: usize,
+    /// The m-th key at the last cut (`u128::MAX` before the first).
+    bound: u128,
+}
+
+impl Lazy<'_> {
+    /// Keeps the best `m` of the buffer and takes the bound from them.
+    fn cut(&mut self) {
+        if self.buf.len() > self.m {
+            self.buf.select_nth_unstable(self.m - 1);
+            self.buf.truncate(self.m);
+            self.bound = self.buf[self.m - 1];
+        }
+    }
+}
+
+impl Candidates for Lazy<'_> {
+    #[inline]
+    fn worst_d2(&self) -> f64 {
+        if self.bound == u128::MAX {
+            f64::INFINITY
+        } else {
+            unkey(self.bound).0
+        }
+    }
+
+    #[inline]
+    fn offer(&mut self, k: u128) {
+        if k < self.bound {
+            self.buf.push(k);
+            if self.buf.len() >= 2 * self.m {
+                self.cut();
+            }
+        }
+    }
+
+    #[inline]
+    fn start(&mut self, tree: &SiteTree<'_>, leaf: usize, q: &Point3, exclude: u32) {
+        tree.scan_leaf(leaf, q, exclude, self);
     }
 }
 
 /// `(d2, id)` as one integer ordered like the pair (`d2 >= 0`, whose bits order like its value).
 #[inline]
-fn key(d2: f64, id: u32) -> u128 {
+pub(crate) fn key(d2: f64, id: u32) -> u128 {
     ((d2.to_bits() as u128) << 32) | id as u128
 }
 
@@ -775,6 +878,25 @@ mod tests {
                 let mut order = lists.order.clone();
                 order.sort_unstable();
                 assert!(order.iter().copied().eq(0..sites.len() as u32));
+            }
+        }
+    }
+
+    #[test]
+    fn unsorted_queries_hold_the_sorted_answer() {
+        let mut rng = Rng::new(13);
+        for trial in 0..12 {
+            let n = 2 + rng.below(900);
+            let pts = if trial % 2 == 0 { grid_points(&mut rng, n, 2 + trial % 5) } else { (0..n).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect() };
+            let tree = SiteTree::new(&pts);
+            let (mut sorted, mut unsorted) = (Vec::new(), Vec::new());
+            for m in [1usize, 3, 50, 299, 1000] {
+                for a in (0..n).step_by(7) {
+                    tree.nearest_keys(&pts[a], a as u32, m, &mut sorted);
+                    tree.nearest_keys_unsorted(&pts[a], a as u32, m, &mut unsorted);
+                    unsorted.sort_unstable();
+                    assert_eq!(sorted, unsorted, "trial {trial} m {m} point {a}");
+                }
             }
         }
     }
