@@ -66,7 +66,8 @@ class RMBPConfig:
             With both `None` the filter is scale-free (ranks only, the paper).
         consensus_distance: beyond the paper, a consensus step: the kept matches become those
             within this distance (clouds' unit) of the rigid pose RANSAC finds when it samples
-            mostly from RMBP's kept matches (the others weigh 0.02) and counts support over all.
+            mostly from RMBP's kept matches (the others weigh 0.02 each, together at most as
+            much as the kept ones) and counts support over all.
             RMBP ranks; rigid geometry with a metric tolerance decides. `inliers` is then that
             consensus set (beliefs unchanged). `None` (default): RMBP's threshold decides.
         far_sample_rank: the far test's r_l (distance to the l-th nearest point) is estimated

@@ -89,7 +89,8 @@ pub struct RmbpConfig {
     pub rigid_distance: Option<f64>,
     /// Consensus step, beyond the paper: with `Some(d)`, the kept set becomes the matches within
     /// `d` (clouds' unit) of the rigid pose that RANSAC finds when it samples mostly from the
-    /// matches RMBP kept (weight 1, the others [`CONSENSUS_UNKEPT_WEIGHT`]) and counts support
+    /// matches RMBP kept (weight 1, the others [`CONSENSUS_UNKEPT_WEIGHT`], together at most as
+    /// much as the kept ones) and counts support
     /// over all of them: RMBP ranks, rigid geometry with a metric tolerance decides. `inliers`
     /// is then that consensus set and no longer `belief >= belief_threshold`; beliefs are
     /// unchanged. Default `None`.
@@ -315,9 +316,26 @@ pub const CONSENSUS_UNKEPT_WEIGHT: f64 = 0.02;
 /// The consensus step of [`RmbpConfig::consensus_distance`]: RANSAC (100k hypotheses at most,
 /// Open3D's edge-length check, least-squares refit, fixed seed) weighted towards `kept`.
 fn consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool], distance: f64) -> Result<Vec<bool>, EngineError> {
-    let weights: Vec<f64> = kept.iter().map(|&k| if k { 1.0 } else { CONSENSUS_UNKEPT_WEIGHT }).collect();
+    let unkept = unkept_weight(kept);
+    let weights: Vec<f64> = kept.iter().map(|&k| if k { 1.0 } else { unkept }).collect();
     let config = RansacConfig { max_iterations: 100_000, seed: CONSENSUS_SEED, ..RansacConfig::default() };
     Ok(ransac(points_source, points_target, distance, Some(&weights), &config)?.inliers)
+}
+
+/// The sampling weight of each unkept match: [`CONSENSUS_UNKEPT_WEIGHT`], but so that the unkept
+/// matches together weigh no more than the kept ones. At 0.02 each, 76,778 unkept matches
+/// outweighed 22 kept (all true) 70 to 1, a sample drew three kept matches once in 360,000 tries,
+/// and the step lost a pose RMBP had found (a 1/512 stress set); with the cap half the draws
+/// come from the kept matches whatever N. Nothing changes while there are fewer than 50 unkept
+/// matches per kept one. With none kept, every match weighs the same.
+fn unkept_weight(kept: &[bool]) -> f64 {
+    let n_kept = kept.iter().filter(|&&k| k).count();
+    let n_unkept = kept.len() - n_kept;
+    if n_kept == 0 || n_unkept == 0 {
+        CONSENSUS_UNKEPT_WEIGHT
+    } else {
+        CONSENSUS_UNKEPT_WEIGHT.min(n_kept as f64 / n_unkept as f64)
+    }
 }
 
 /// Seed of the consensus step's sampler (fixed: the filter is deterministic).
@@ -610,5 +628,22 @@ mod tests {
         assert_eq!(range(cfg(&|c| c.max_iterations = 0)), "max_iterations");
         assert_eq!(range(cfg(&|c| c.cascade_min_matches = 1)), "cascade_min_matches");
         assert!(rmbp(&ps, &qs, None, &cfg(&|c| c.k = Some(19))).is_ok());
+    }
+
+    #[test]
+    fn consensus_finds_a_few_kept_true_matches_among_many_unkept() {
+        // 12 kept matches, all true, among 100,000 unkept outliers (a set at 1/8000 after RMBP).
+        // At 0.02 per unkept match a sample would draw three kept matches once in ~4.7 million
+        // tries (this test fails so); with the unkept together capped at the kept weight, half
+        // the draws are kept ones.
+        let (ps, qs) = stress(12, 100_000, 9);
+        let kept: Vec<bool> = (0..ps.len()).map(|i| i < 12).collect();
+        assert!((unkept_weight(&kept) - 12.0 / 100_000.0).abs() < 1e-12);
+        let found = consensus(&ps, &qs, &kept, 0.01).unwrap();
+        assert!(found[..12].iter().all(|&b| b), "a true match was lost");
+        assert!(found[12..].iter().filter(|&&b| b).count() < 5);
+        // Few unkept matches per kept one: the weight stays 0.02.
+        assert_eq!(unkept_weight(&kept[..12 + 500]), CONSENSUS_UNKEPT_WEIGHT);
+        assert_eq!(unkept_weight(&vec![false; 10]), CONSENSUS_UNKEPT_WEIGHT);
     }
 }
