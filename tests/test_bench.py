@@ -158,7 +158,9 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
     assert registration["kiss-matcher"]["error"] is None
     assert registration["teaser"]["error"].startswith("cannot run:")
     outliers = [r for r in rows if r["suite"] == "outliers" and r["error"] is None]
-    assert {r["kind"] for r in outliers} == {"uniform", "structured"}
+    assert {(r["truth"], r["kind"]) for r in outliers} == {(t, k) for t in ("fpfh", "nearest") for k in ("uniform", "structured", "cloud")}
+    # The "nearest" true matches lie within 1 cm of their partner and get the 2 cm inlier distance.
+    assert {r["distance"] for r in outliers if r["truth"] == "nearest"} == {0.02}
     # 150 true matches (or all the pair has) at each ratio: the input ratio is the one asked for.
     for r in outliers:
         assert abs(r["input_inlier_ratio"] - r["ratio"]) < 0.01, r
@@ -167,7 +169,7 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
 
     files = sorted((quick_run / "match-files").glob("*_1-*.txt"))
     sets = [f for f in files if not f.name.endswith((".labels.txt", ".gt.txt"))]
-    assert len(sets) == 4  # 2 kinds x 2 ratios of the one pair
+    assert len(sets) == 12  # 2 kinds of true matches x 3 of outliers x 2 ratios of the one pair
     for path in sets:
         written = read_match_file(path)
         labels = np.loadtxt(path.with_name(path.name.replace(".txt", ".labels.txt")))
@@ -187,7 +189,7 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
         assert hpatches[method]["error"] is None
         assert 0.5 < hpatches[method]["verification_map"] <= 1 and 0 < hpatches[method]["matching_map"] <= 1
     assert "not applicable" in hpatches["fpfh"]["error"]
-    for plot in ("registration_recall", "correspondences", "outliers_uniform", "outliers_structured", "speed"):
+    for plot in ("registration_recall", "correspondences", "outliers_uniform", "outliers_structured", "outliers_cloud-nearest", "speed"):
         width, height = _png_size(quick_run / "plots" / f"{plot}.png")
         assert width > 200 and height > 100
         assert f"plots/{plot}.png" in report

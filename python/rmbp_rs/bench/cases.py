@@ -243,13 +243,18 @@ def pair_cache_path(out_dir: Path, pair: PairSpec, voxel_size: float) -> Path:
 
 
 @functools.lru_cache(maxsize=16)
-def _side(kind: str, folder: str, index: int, voxel_size: float, cache_dir: Path | None) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float32], float]:
-    """(points, downsampled points, keypoints, descriptors, seconds) of one fragment; memoised,
-    since a fragment takes part in many pairs."""
+def fragment_points(kind: str, folder: str, index: int, cache_dir: Path | None = None) -> NDArray[np.float64]:
+    """(N, 3) the full-resolution points of one fragment of a pair; memoised, since a fragment
+    takes part in many pairs."""
     if kind == "3dmatch":
-        points = _read_cloud(Path(folder) / f"cloud_bin_{index}.ply")
-    else:
-        points = np.asarray(_fragment(Path(folder), index, cache_dir).points, dtype=np.float64)
+        return _read_cloud(Path(folder) / f"cloud_bin_{index}.ply")
+    return np.asarray(_fragment(Path(folder), index, cache_dir).points, dtype=np.float64)
+
+
+@functools.lru_cache(maxsize=16)
+def _side(kind: str, folder: str, index: int, voxel_size: float, cache_dir: Path | None) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64], NDArray[np.float32], float]:
+    """(points, downsampled points, keypoints, descriptors, seconds) of one fragment; memoised."""
+    points = fragment_points(kind, folder, index, cache_dir)
     return (points, *_features(points, voxel_size))
 
 

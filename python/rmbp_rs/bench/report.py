@@ -3,6 +3,7 @@ alone: every figure in the report is a row the harness measured."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -257,10 +258,15 @@ def _outliers(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
     lines = [
         "## Outliers (the paper's section 5.2, with real localisation noise)",
         "",
-        "True matches: up to 150 of a real pair's FPFH matches that lie within 0.1 m under the ground truth (their "
-        "real noise kept), plus outliers for each inlier ratio: `uniform` in the true matches' bounding boxes (the "
-        "paper), `structured` the descriptor's own wrong matches. Means over the pairs; median point distance: of the "
-        "true matches' source points under the RANSAC pose on the kept matches against the truth.",
+        "True matches, 150 per set, real noise kept, of two kinds. `fpfh`: a real pair's FPFH matches that lie within "
+        "0.1 m under the ground truth (residuals up to 0.1 m; every method is given 0.1 m as its inlier distance). "
+        "`nearest`: the paper's kind, as the authors' published stress files have them (their true matches' residuals "
+        "reach exactly 1 cm, median 7.6 mm): source keypoints with their nearest point of the full-resolution target "
+        "fragment under the truth, residual under 1 cm (every method is given 2 cm, the most two true matches' "
+        "distances can differ by). Outliers for each inlier ratio (true / all): `uniform` in the true matches' "
+        "bounding boxes, `structured` the descriptor's own wrong matches, `cloud` random points of the two "
+        "downsampled clouds paired at random (how the authors' files draw theirs). Means over the pairs; median "
+        "point distance: of the true matches' source points under the RANSAC pose on the kept matches against the truth.",
         "",
     ]
     ok = [r for r in rows if not r.get("error")]
@@ -269,12 +275,14 @@ def _outliers(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
     if pairs:
         lines += ["Pairs: " + ", ".join(f"`{p}`" for p in pairs), ""]
     metrics = [("inlier_precision", "IP"), ("inlier_recall", "IR"), ("outlier_precision", "OP"), ("outlier_recall", "OR"), ("median_point_distance_m", "median dist m")]
-    for kind in ("uniform", "structured"):
-        mine = [r for r in ok if r["kind"] == kind]
+    for truth, kind in itertools.product(("fpfh", "nearest"), ("uniform", "structured", "cloud")):
+        mine = [r for r in ok if r["kind"] == kind and r.get("truth", "fpfh") == truth]
         if not mine:
             continue
         ratios = sorted({r["ratio"] for r in mine}, reverse=True)
-        lines += [f"### {kind} outliers: IP / IR per inlier ratio", ""]
+        distance = mine[0].get("distance", 0.1)
+        name = kind if truth == "fpfh" else f"{kind}-{truth}"
+        lines += [f"### {kind} outliers, {truth} true matches: IP / IR per inlier ratio", ""]
         table = []
         for method in methods:
             cells: list[Any] = [method]
@@ -284,7 +292,7 @@ def _outliers(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
                 cells.append(f"{_fmt(ip, 2)} / {_fmt(ir, 2)}" if cell else "-")
             cells.append(_mean(r["seconds"] for r in mine if r["method"] == method))
             table.append(cells)
-        ceiling: list[Any] = ["(ceiling: every true match + the outliers within 0.1 m of their true position)"]
+        ceiling: list[Any] = [f"(ceiling: every true match + the outliers within {distance:g} m of their true position)"]
         for ratio in ratios:
             cell = [r for r in mine if r["ratio"] == ratio and r.get("inlier_precision_ceiling") is not None]
             ceiling.append(f"{_fmt(_mean(r['inlier_precision_ceiling'] for r in cell), 2)} / 1.00" if cell else "-")
@@ -308,7 +316,7 @@ def _outliers(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
             if key == "median_point_distance_m":
                 ax.set_yscale("log")
         axes[0].legend(fontsize=7)
-        lines += [f"![{kind} outliers]({_save(fig, out_dir, f'outliers_{kind}.png')})", ""]
+        lines += [f"![{name} outliers]({_save(fig, out_dir, f'outliers_{name}.png')})", ""]
     return lines
 
 

@@ -18,7 +18,7 @@ from typing import Any, Iterable, Sequence
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs.bench.cases import PairSpec
 from rmbp_rs.bench.peers import CORRESPONDENCE_METHODS, REGISTRATION_METHODS, peer_versions
-from rmbp_rs.bench.suites import OUTLIER_METHODS, OUTLIER_RATIOS, SUITES, run_task
+from rmbp_rs.bench.suites import OUTLIER_KINDS, OUTLIER_METHODS, OUTLIER_RATIOS, OUTLIER_TRUTHS, SUITES, run_task
 
 __all__ = ["execute", "machine", "plan", "read_rows"]
 
@@ -104,10 +104,13 @@ def plan(
         ranked = sorted(pairs, key=lambda item: -counts.get(item[0].name, 0))[: OUTLIER_PAIRS_QUICK if quick else OUTLIER_PAIRS]
         for method in _pick(methods, OUTLIER_METHODS, suite):
             for spec, path in ranked:
-                for kind in ("uniform", "structured"):
-                    for ratio in QUICK_RATIOS if quick else OUTLIER_RATIOS:
-                        payload = {"path": str(path), "pair": spec.name, "ratio": ratio, "kind": kind, "seed": seed, "match_files": match_files}
-                        add(f"{spec.name}/{kind}/1:{round(1 / ratio)}", method, None, payload)
+                for truth in OUTLIER_TRUTHS:
+                    for kind in OUTLIER_KINDS:
+                        for ratio in QUICK_RATIOS if quick else OUTLIER_RATIOS:
+                            payload = {"path": str(path), "pair": spec.name, "ratio": ratio, "kind": kind, "truth": truth, "seed": seed, "match_files": match_files}
+                            # The "fpfh" cases keep their names, so an earlier results file resumes.
+                            label = kind if truth == "fpfh" else f"{kind}-{truth}"
+                            add(f"{spec.name}/{label}/1:{round(1 / ratio)}", method, None, payload)
     elif suite == "speed":
         sizes = SPEED_SIZES_QUICK if quick else SPEED_SIZES
         for stage in _pick(methods, sizes, suite):

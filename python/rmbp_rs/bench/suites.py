@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rmbp_rs.bench.cases import LABEL_DISTANCE, load_prepared
+from rmbp_rs.bench.cases import LABEL_DISTANCE, fragment_points, load_prepared
 from rmbp_rs.bench.peers import CORRESPONDENCE_METHODS, REGISTRATION_METHODS, availability
 from rmbp_rs.stress import match_quality, pose_errors, transform_points
 
@@ -59,6 +59,18 @@ ROW_FIELDS = (
 )
 OUTLIER_RATIOS = tuple(1 / 2**k for k in range(1, 10))  # 1/2 ... 1/512
 OUTLIER_TRUE_MATCHES = 150
+# Where the true matches of an outlier set come from. "fpfh": the pair's own true FPFH matches at
+# the 0.1 m label distance, so their residuals reach 0.1 m (median about 4 cm at 5 cm voxels).
+# "nearest": the paper's kind of set as issue 10 describes it ("150 true matches from a real pair,
+# each with a few millimetres of residual"): source keypoints with their nearest point of the
+# full-resolution target fragment under the truth, kept where that residual is under 1 cm (median
+# about 5 mm on the 7-Scenes fragments: sensor noise, sampling and the ground truth's own error).
+OUTLIER_TRUTHS = ("fpfh", "nearest")
+OUTLIER_KINDS = ("uniform", "structured", "cloud")
+NEAREST_RESIDUAL = 0.01
+# The inlier distance every method gets on "nearest" sets, fixed by construction, not tuned: the
+# distances between two true matches' points differ by at most the sum of their residuals.
+NEAREST_DISTANCE = 2 * NEAREST_RESIDUAL
 OUTLIER_METHODS = ("rmbp", "rmbp-no-consensus", "rmbp-relative", "rmbp-scale-free", "rmbp-paper", "rmbp-authors", "sc2pcr", "engine-ransac")
 
 
@@ -232,23 +244,51 @@ def _descriptor_neighbours(desc_source: NDArray[np.float32], desc_target: NDArra
     return out
 
 
-def outlier_set(path: str, ratio: float, kind: str, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]:
-    """(p, q, is_true, T_truth): up to 150 of the pair's own true FPFH matches (their real
-    localisation noise kept) plus outliers for `ratio` true / all. `kind="uniform"`: points drawn
-    uniformly in the true matches' bounding boxes (the overlap), as the paper; `"structured"`: the
-    descriptor's own wrong matches (the source keypoints' nearest target descriptors whose points
-    lie over 0.1 m apart under the truth)."""
+def _nearest_true_matches(pair: Any, rng: np.random.Generator) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Up to 150 (source keypoint, nearest full-resolution target point under the truth) pairs
+    whose residual is under `NEAREST_RESIDUAL` (the "nearest" true matches)."""
+    from rmbp_rs._engine import putative_matches
+
+    spec = pair.spec
+    points_target = fragment_points(spec.kind, spec.folder, spec.target)
+    nearest = putative_matches(transform_points(pair.T_truth, pair.keypoints_source), points_target, mutual=False)
+    rows = np.flatnonzero(nearest.distances < NEAREST_RESIDUAL**2)  # squared distances
+    if len(rows) > OUTLIER_TRUE_MATCHES:
+        rows = np.sort(rng.choice(rows, OUTLIER_TRUE_MATCHES, replace=False))
+    matches = nearest.pairs[rows]
+    return pair.keypoints_source[matches[:, 0]], points_target[matches[:, 1]]
+
+
+def outlier_set(
+    path: str, ratio: float, kind: str, seed: int, truth: str = "fpfh"
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64]]:
+    """(p, q, is_true, T_truth): up to 150 true matches of the pair (`truth`, see
+    `OUTLIER_TRUTHS`: the pair's own true FPFH matches, or keypoints with their nearest target
+    point; real noise either way) plus outliers for `ratio` true / all. `kind="uniform"`: points
+    drawn uniformly in the true matches' bounding boxes (the overlap), as the paper;
+    `"structured"`: the descriptor's own wrong matches (the source keypoints' nearest target
+    descriptors whose points lie over 0.1 m apart under the truth)."""
+    if truth not in OUTLIER_TRUTHS:
+        raise ValueError(f"truth: expected one of {OUTLIER_TRUTHS}, got {truth!r}")
     pair = load_prepared(path)
-    rng = np.random.default_rng([seed, int(round(1 / ratio)), 0 if kind == "uniform" else 1])
-    true_rows = np.flatnonzero(pair.is_true)
-    if len(true_rows) > OUTLIER_TRUE_MATCHES:
-        true_rows = np.sort(rng.choice(true_rows, OUTLIER_TRUE_MATCHES, replace=False))
-    p_true, q_true = pair.match_points(pair.mutual[true_rows])
-    n_true = len(true_rows)
+    stream = [seed, int(round(1 / ratio)), OUTLIER_KINDS.index(kind)]
+    # The "fpfh" sets keep the stream they always had, so earlier rows stay comparable.
+    rng = np.random.default_rng(stream if truth == "fpfh" else stream + [1])
+    if truth == "fpfh":
+        true_rows = np.flatnonzero(pair.is_true)
+        if len(true_rows) > OUTLIER_TRUE_MATCHES:
+            true_rows = np.sort(rng.choice(true_rows, OUTLIER_TRUE_MATCHES, replace=False))
+        p_true, q_true = pair.match_points(pair.mutual[true_rows])
+    else:
+        p_true, q_true = _nearest_true_matches(pair, rng)
+    n_true = len(p_true)
     n_out = int(round(n_true / ratio)) - n_true
     if kind == "uniform":
         p_out = rng.uniform(p_true.min(axis=0), p_true.max(axis=0), size=(n_out, 3))
         q_out = rng.uniform(q_true.min(axis=0), q_true.max(axis=0), size=(n_out, 3))
+    elif kind == "cloud":
+        p_out = pair.down_source[rng.integers(0, len(pair.down_source), n_out)]
+        q_out = pair.down_target[rng.integers(0, len(pair.down_target), n_out)]
     else:
         k = int(min(64, math.ceil(n_out / max(1, len(pair.desc_source))) + 2))
         neighbours = _descriptor_neighbours(pair.desc_source, pair.desc_target, k)
@@ -267,8 +307,9 @@ def outlier_set(path: str, ratio: float, kind: str, seed: int) -> tuple[NDArray[
 
 def _outliers(task: dict[str, Any], row: dict[str, Any]) -> None:
     spec = task["input"]
-    p, q, is_true, T_truth = outlier_set(spec["path"], spec["ratio"], spec["kind"], spec.get("seed", 0))
-    row.update(num_input=len(p), input_inlier_ratio=float(is_true.mean()), ratio=spec["ratio"], kind=spec["kind"], pair=spec["pair"])
+    truth = spec.get("truth", "fpfh")
+    p, q, is_true, T_truth = outlier_set(spec["path"], spec["ratio"], spec["kind"], spec.get("seed", 0), truth)
+    row.update(num_input=len(p), input_inlier_ratio=float(is_true.mean()), ratio=spec["ratio"], kind=spec["kind"], truth=truth, pair=spec["pair"])
     if spec.get("match_files"):
         from rmbp_rs.io import write_atomically, write_match_file
 
@@ -276,18 +317,19 @@ def _outliers(task: dict[str, Any], row: dict[str, Any]) -> None:
         # parallel workers cannot leave half a file).
         folder = Path(spec["match_files"])
         folder.mkdir(parents=True, exist_ok=True)
-        stem = f"{spec['pair'].replace('/', '_').replace('>', '')}_{spec['kind']}_1-{int(round(1 / spec['ratio']))}"
+        suffix = "" if truth == "fpfh" else f"-{truth}"
+        stem = f"{spec['pair'].replace('/', '_').replace('>', '')}_{spec['kind']}{suffix}_1-{int(round(1 / spec['ratio']))}"
         write_match_file(folder / f"{stem}.txt", p, q, np.full(len(p), 0.5))
         write_atomically(folder / f"{stem}.labels.txt", "".join("1\n" if t else "0\n" for t in is_true))
         write_atomically(folder / f"{stem}.gt.txt", "\n".join(" ".join(f"{v!r}" for v in r) for r in T_truth.tolist()) + "\n")
-    distance = float(spec.get("distance", LABEL_DISTANCE))
+    distance = float(spec.get("distance", LABEL_DISTANCE if truth == "fpfh" else NEAREST_DISTANCE))
     # Outliers that land within the label distance of their true position are wrong by
-    # construction but right by the 0.1 m test the other suites label with: no geometric method
-    # at that tolerance can tell them from the true matches, whose real residuals reach 0.1 m too.
+    # construction but right by the distance test the methods are given: no geometric method at
+    # that tolerance can tell them from the true matches, whose real residuals reach it too.
     # The IP of keeping every true match and exactly those outliers is the ceiling reported beside.
     residual = np.linalg.norm(transform_points(T_truth, p) - q, axis=1)
     within = int(np.count_nonzero(~is_true & (residual < distance)))
-    row.update(outliers_within_distance=within, inlier_precision_ceiling=float(is_true.sum() / (is_true.sum() + within)))
+    row.update(distance=distance, outliers_within_distance=within, inlier_precision_ceiling=float(is_true.sum() / (is_true.sum() + within)))
     run, _ = CORRESPONDENCE_METHODS[task["method"]]
     outcome = run(p, q, distance, None)
     quality = match_quality(outcome.kept, is_true)
