@@ -247,13 +247,17 @@ impl<'a> SiteTree<'a> {
         if m == 0 || self.nodes.is_empty() {
             return;
         }
-        // Start at the leaf the query falls in (a tight first radius).
+        self.climb(self.leaf_at(query), query, exclude, &mut Sorted { best: out, m });
+    }
+
+    /// The leaf `query` falls in, where a search starts (a tight first radius).
+    fn leaf_at(&self, query: &Point3) -> usize {
         let mut node = 0usize;
         while self.nodes[node].left != u32::MAX {
             let nd = &self.nodes[node];
             node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
         }
-        self.climb(node, query, exclude, &mut Sorted { best: out, m });
+        node
     }
 
     /// The `m` nearest positions to `query` other than index `exclude`, as [`key`]s in no
@@ -267,13 +271,8 @@ impl<'a> SiteTree<'a> {
         if m == 0 || self.nodes.is_empty() {
             return;
         }
-        let mut node = 0usize;
-        while self.nodes[node].left != u32::MAX {
-            let nd = &self.nodes[node];
-            node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
-        }
         let mut lazy = Lazy { buf: out, m, bound: u128::MAX };
-        self.climb(node, query, exclude, &mut lazy);
+        self.climb(self.leaf_at(query), query, exclude, &mut lazy);
         lazy.cut();
     }
 
