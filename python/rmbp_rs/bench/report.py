@@ -456,6 +456,18 @@ PROVENANCE = """## What the defaults were tuned on
   longer counts against the margin: added after this harness had shown the right 10-30% pose `950->650` given up
   to a rival with 44% violation, and checked on the rooms before the harness ran it (165 right of 168 converged,
   none given up, against 163 of 166); so that pair's verdict is not held out from it either.
+- Two engine rules of 2026-12-17 were prompted by rows of this harness's outlier suite, and checked on the demo
+  pair's stress sets (uniform and cloud outliers, 1/16 ... 1/512, 3-5 seeds: IP and IR moved by at most 0.06,
+  mostly 0.00-0.01), not fitted to them. The cascade's halving cut may drop a large group of equal beliefs
+  (matches without evidence) when that lands nearer the half: a cloud-outlier set at 1/512 took 51 s, 40 rounds.
+  The consensus step's unkept matches together weigh at most as much as the kept ones: the `nearest` uniform set
+  of `650->600` at 1/512 had lost a pose RMBP had found (22 kept, all true, among 76,778 unkept at 0.02 each).
+  So that pair's 1/512 `rmbp` row is not held out from the second rule.
+- `RMBPConfig.authors()` keeps matches that repeat a point as nodes: read from the authors' published stress file
+  at 1/4 (zlthinker/RMBP `test/3D-3D`), on which their program keeps 149 (this preset now 149, 89 before). Their
+  files are not in this harness's data (`benches/authors_files.py` runs them).
+- The `nearest` true matches' 1 cm bound is the authors' files' own (their true residuals reach exactly 1 cm);
+  the 2 cm inlier distance given to every method on them follows from it (two residuals under 1 cm each).
 - Held out from every choice but the verdict's thresholds (above): the 9 pairs of 10-30% overlap of
   `7scenes-redkitchen` 600-999 (the 3DLoMatch split), and the structured-outlier sets.
 - `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
