@@ -90,10 +90,9 @@ pub struct RmbpConfig {
     /// Consensus step, beyond the paper: with `Some(d)`, the kept set becomes the matches within
     /// `d` (clouds' unit) of the rigid pose that RANSAC finds when it samples mostly from the
     /// matches RMBP kept (weight 1, the others [`CONSENSUS_UNKEPT_WEIGHT`], together at most as
-    /// much as the kept ones) and counts support
-    /// over all of them: RMBP ranks, rigid geometry with a metric tolerance decides. `inliers`
-    /// is then that consensus set and no longer `belief >= belief_threshold`; beliefs are
-    /// unchanged. Default `None`.
+    /// much as the kept ones) and counts support over all of them: RMBP ranks, rigid geometry
+    /// with a metric tolerance decides. `inliers` is then that consensus set and no longer
+    /// `belief >= belief_threshold`; beliefs are unchanged. Default `None`.
     pub consensus_distance: Option<f64>,
 }
 

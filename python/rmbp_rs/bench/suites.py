@@ -63,8 +63,8 @@ OUTLIER_TRUE_MATCHES = 150
 # the 0.1 m label distance, so their residuals reach 0.1 m (median about 4 cm at 5 cm voxels).
 # "nearest": the paper's kind of set as issue 10 describes it ("150 true matches from a real pair,
 # each with a few millimetres of residual"): source keypoints with their nearest point of the
-# full-resolution target fragment under the truth, kept where that residual is under 1 cm (median
-# about 5 mm on the 7-Scenes fragments: sensor noise, sampling and the ground truth's own error).
+# full-resolution target fragment under the truth, kept where that residual is under 1 cm, the
+# bound the authors' published files have (sensor noise, sampling and the ground truth's own error).
 OUTLIER_TRUTHS = ("fpfh", "nearest")
 OUTLIER_KINDS = ("uniform", "structured", "cloud")
 NEAREST_RESIDUAL = 0.01
@@ -267,7 +267,8 @@ def outlier_set(
     point; real noise either way) plus outliers for `ratio` true / all. `kind="uniform"`: points
     drawn uniformly in the true matches' bounding boxes (the overlap), as the paper;
     `"structured"`: the descriptor's own wrong matches (the source keypoints' nearest target
-    descriptors whose points lie over 0.1 m apart under the truth)."""
+    descriptors whose points lie over 0.1 m apart under the truth); `"cloud"`: random points of
+    the two downsampled clouds paired at random, as the authors' published files draw theirs."""
     if truth not in OUTLIER_TRUTHS:
         raise ValueError(f"truth: expected one of {OUTLIER_TRUTHS}, got {truth!r}")
     pair = load_prepared(path)
