@@ -313,13 +313,29 @@ pub fn rmbp(
 pub const CONSENSUS_UNKEPT_WEIGHT: f64 = 0.02;
 
 /// The consensus step of [`RmbpConfig::consensus_distance`]: RANSAC (100k hypotheses at most,
-/// Open3D's edge-length check, least-squares refit, fixed seed) weighted towards `kept`.
+/// Open3D's edge-length check, least-squares refit, fixed seed) weighted towards `kept`, and a
+/// plain RANSAC over all matches (1M at most); the inliers of the better supported pose.
 fn consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool], distance: f64) -> Result<Vec<bool>, EngineError> {
     let unkept = unkept_weight(kept);
     let weights: Vec<f64> = kept.iter().map(|&k| if k { 1.0 } else { unkept }).collect();
     let config = RansacConfig { max_iterations: 100_000, seed: CONSENSUS_SEED, ..RansacConfig::default() };
-    Ok(ransac(points_source, points_target, distance, Some(&weights), &config)?.inliers)
+    let guided = ransac(points_source, points_target, distance, Some(&weights), &config)?.inliers;
+    // And a plain RANSAC over all matches: RMBP's ranks can put every true match below a group of
+    // locally consistent wrong ones (a descriptor's near-misses), and samples drawn from its kept
+    // set then never hold three true matches. On the harness's structured stress sets at 1/32 and
+    // 1/64 (true matches a few millimetres off) RMBP kept none of them while a plain RANSAC still
+    // found the pose. The better supported of the two poses decides, so the step never does worse
+    // than that RANSAC; it stops early when its own sampling is confident (a cost only where
+    // the inlier ratio is low).
+    let plain_config = RansacConfig { max_iterations: CONSENSUS_PLAIN_ITERATIONS, seed: CONSENSUS_SEED ^ 1, ..RansacConfig::default() };
+    let plain = ransac(points_source, points_target, distance, None, &plain_config)?.inliers;
+    let support = |inliers: &[bool]| inliers.iter().filter(|&&b| b).count();
+    Ok(if support(&plain) > support(&guided) { plain } else { guided })
 }
+
+/// Hypotheses of the consensus step's plain (unweighted) RANSAC at most, as the harness's
+/// `engine-ransac` peer.
+const CONSENSUS_PLAIN_ITERATIONS: usize = 1_000_000;
 
 /// The sampling weight of each unkept match: [`CONSENSUS_UNKEPT_WEIGHT`], but so that the unkept
 /// matches together weigh no more than the kept ones. At 0.02 each, 76,778 unkept matches
