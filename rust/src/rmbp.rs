@@ -661,4 +661,28 @@ mod tests {
         assert_eq!(unkept_weight(&kept[..12 + 500]), CONSENSUS_UNKEPT_WEIGHT);
         assert_eq!(unkept_weight(&vec![false; 10]), CONSENSUS_UNKEPT_WEIGHT);
     }
+
+    #[test]
+    fn consensus_falls_back_on_a_plain_ransac_when_the_kept_matches_are_a_decoy() {
+        // 100 true matches among 6,000 outliers, and RMBP "kept" 60 decoys that agree on another
+        // rigid motion. Samples drawn from the kept set find the decoys' pose (60 supporters) and
+        // hold three true matches once in ~2 million tries; the plain RANSAC finds the true pose
+        // (100), which must win. (This test fails without the plain pass.)
+        let (mut ps, mut qs) = stress(100, 6_000, 5);
+        // The true matches in the middle of the index range: a sample is drawn by inverting
+        // cumulative weights, so at the front they would be hit by any unusually small draws.
+        ps[..3_100].rotate_left(100);
+        qs[..3_100].rotate_left(100);
+        let truth = 3_000..3_100;
+        let mut rng = Rng(77);
+        for _ in 0..60 {
+            let p = [3.0 * rng.uniform(), 2.0 * rng.uniform(), 0.5 * rng.uniform()];
+            ps.push(p);
+            qs.push([p[0] + 2.0, p[1] - 1.0, p[2] + 0.3]);
+        }
+        let kept: Vec<bool> = (0..ps.len()).map(|i| i >= 6_100).collect();
+        let found = consensus(&ps, &qs, &kept, 0.01).unwrap();
+        assert!(found[truth].iter().all(|&b| b), "the true pose was not chosen");
+        assert!(found[6_100..].iter().all(|&b| !b));
+    }
 }
