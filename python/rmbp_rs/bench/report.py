@@ -462,7 +462,11 @@ PROVENANCE = """## What the defaults were tuned on
   (matches without evidence) when that lands nearer the half: a cloud-outlier set at 1/512 took 51 s, 40 rounds.
   The consensus step's unkept matches together weigh at most as much as the kept ones: the `nearest` uniform set
   of `650->600` at 1/512 had lost a pose RMBP had found (22 kept, all true, among 76,778 unkept at 0.02 each).
-  So that pair's 1/512 `rmbp` row is not held out from the second rule.
+  So that pair's 1/512 `rmbp` row is not held out from the second rule. A third: the consensus step also runs a
+  plain RANSAC over all matches (1M hypotheses at most) and keeps the better supported pose, after the `nearest`
+  structured sets had lost the pose from 1/32 (RMBP kept no true match there) while `engine-ransac` found it; on
+  the demo pair's sets it changed nothing (5 seeds, within 0.01). So the structured `rmbp` rows are not held out
+  from it.
 - `RMBPConfig.authors()` keeps matches that repeat a point as nodes: read from the authors' published stress file
   at 1/4 (zlthinker/RMBP `test/3D-3D`), on which their program keeps 149 (this preset now 149, 89 before). Their
   files are not in this harness's data (`benches/authors_files.py` runs them).
