@@ -31,7 +31,6 @@ use crate::graph::MatchGraph;
 use crate::neighbors::{dist2, key, SiteTree};
 use crate::rmbp::RmbpResult;
 use crate::{EngineError, Point3};
-use rayon::prelude::*;
 use std::collections::HashSet;
 
 /// Options of [`authors_rmbp`]; `None` k and l are derived from N as the authors do.
@@ -70,21 +69,18 @@ fn invalid(name: &'static str, value: impl std::fmt::Display, expected: &str) ->
 /// matches, and keeping them sorted while searching took 5.7 of the 7.0 s.)
 fn neighbour_summaries(points: &[Point3], k: usize, l: usize) -> (Vec<Vec<u32>>, Vec<u128>) {
     let tree = SiteTree::new(points);
-    points
-        .par_iter()
-        .enumerate()
-        .map_init(Vec::new, |keys, (i, p)| {
-            tree.nearest_keys_unsorted(p, i as u32, l - 1, keys);
-            let last = keys.iter().copied().max().unwrap_or(0);
-            let k = k.min(keys.len());
-            if k > 0 && k < keys.len() {
-                keys.select_nth_unstable(k - 1);
-            }
-            let first = &mut keys[..k];
-            first.sort_unstable();
-            (first.iter().map(|&key| key as u32).collect(), last)
-        })
-        .unzip()
+    tree.map_nearest_unsorted(l - 1, |_, keys| {
+        let last = keys.iter().copied().max().unwrap_or(0);
+        let k = k.min(keys.len());
+        if k > 0 && k < keys.len() {
+            keys.select_nth_unstable(k - 1);
+        }
+        let first = &mut keys[..k];
+        first.sort_unstable();
+        (first.iter().map(|&key| key as u32).collect::<Vec<u32>>(), last)
+    })
+    .into_iter()
+    .unzip()
 }
 
 /// The authors' RMBP graph (steps 1-4 of the module doc) over all matches.

@@ -276,6 +276,54 @@ impl<'a> SiteTree<'a> {
         lazy.cut();
     }
 
+    /// For every tree point, its `m` nearest other points as [`key`]s in no particular order
+    /// (the answer of [`SiteTree::nearest_keys_unsorted`]), handed to `f(index, keys)`; the
+    /// results in index order. Points go in tree order, and each search starts from a bound
+    /// instead of none: the previous point `p`'s m-th distance `r_p` plus `|p - q|` (triangle
+    /// inequality: `p` and its m nearest lie within it of `q`, so at least m others of `q` do).
+    /// Unbounded, a large-m search collects and cuts every candidate of whole subtrees until its
+    /// buffer first fills; with the bound it scans little more than the ball. Same sets exactly:
+    /// the bound is inflated far beyond rounding error, and a search that still finds fewer than
+    /// m runs again unbounded.
+    pub fn map_nearest_unsorted<T: Send>(&self, m: usize, f: impl Fn(u32, &mut Vec<u128>) -> T + Sync) -> Vec<T> {
+        let n = self.pts.len();
+        let want = m.min(n.saturating_sub(1));
+        let mut done: Vec<(u32, T)> = (0..n)
+            .into_par_iter()
+            .step_by(MAP_CHUNK)
+            .flat_map_iter(|start| {
+                let mut keys = Vec::with_capacity(2 * m);
+                let mut previous: Option<(Point3, f64)> = None;
+                let mut out = Vec::with_capacity(MAP_CHUNK);
+                for t in start..(start + MAP_CHUNK).min(n) {
+                    let (q, id) = (&self.pts[t], self.ids[t]);
+                    keys.clear();
+                    if want > 0 {
+                        let bound = previous.map_or(u128::MAX, |(p, r)| {
+                            let reach = dist2(&p, q).sqrt() + r;
+                            key(reach * reach * (1.0 + 1e-9) + f64::MIN_POSITIVE, u32::MAX)
+                        });
+                        let mut lazy = Lazy { buf: &mut keys, m: want, bound };
+                        self.climb(self.leaf_of[t] as usize, q, id, &mut lazy);
+                        lazy.cut();
+                        if keys.len() < want {
+                            let mut lazy = Lazy { buf: &mut keys, m: want, bound: u128::MAX };
+                            lazy.buf.clear();
+                            self.climb(self.leaf_of[t] as usize, q, id, &mut lazy);
+                            lazy.cut();
+                        }
+                        let last = keys.iter().copied().max().unwrap_or(0);
+                        previous = Some((*q, unkey(last).0.sqrt()));
+                    }
+                    out.push((id, f(id, &mut keys)));
+                }
+                out
+            })
+            .collect();
+        done.sort_unstable_by_key(|&(id, _)| id);
+        done.into_iter().map(|(_, value)| value).collect()
+    }
+
     /// [`SiteTree::nearest_keys`] for the tree's own point at tree position `t`, excluding it
     /// (its leaf is known: no descent).
     fn nearest_keys_of(&self, t: usize, m: usize, out: &mut Vec<u128>) {
@@ -427,6 +475,10 @@ impl Candidates for Sorted<'_> {
         tree.scan_first_leaf(leaf, q, exclude, self.m, self.best);
     }
 }
+
+/// Tree positions per task of [`SiteTree::map_nearest_unsorted`] (each chunk's first search is
+/// unbounded).
+const MAP_CHUNK: usize = 256;
 
 /// The unsorted buffer of [`SiteTree::nearest_keys_unsorted`].
 struct Lazy<'b> {
@@ -695,14 +747,9 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
         FarMethod::Sampled { q, exact_below, seed } => (q.max(1), exact_below, seed),
     };
     if q > l || s <= exact_below {
-        let mut r2 = vec![0.0; s];
-        let mut tie = vec![0u32; s];
-        r2.par_iter_mut().zip(tie.par_iter_mut()).enumerate().for_each_init(Vec::new, |buf, (a, (r, t))| {
-            tree.nearest_keys(&tree.positions[a], a as u32, l + 1, buf);
-            let (d2, b) = unkey(buf[l]);
-            *r = d2;
-            *t = b;
-        });
+        // The (l + 1)-th nearest other site's key: the largest of the l + 1 nearest, from the
+        // bounded unsorted queries (a sorted list of l + 1 costs O(l) per insertion).
+        let (r2, tie) = tree.map_nearest_unsorted(l + 1, |_, keys| unkey(keys.iter().copied().max().unwrap_or(0))).into_iter().unzip();
         return FarThresholds { r2, tie, exact: true, radius_only: false };
     }
     let (in_sample, sample_pos) = far_sample(tree.positions, l, q, seed);
@@ -895,6 +942,33 @@ mod tests {
                     tree.nearest_keys_unsorted(&pts[a], a as u32, m, &mut unsorted);
                     unsorted.sort_unstable();
                     assert_eq!(sorted, unsorted, "trial {trial} m {m} point {a}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bounded_tree_order_queries_hold_the_unbounded_answer() {
+        let mut rng = Rng::new(29);
+        for trial in 0..10 {
+            let n = 2 + rng.below(1500);
+            let mut pts = if trial % 2 == 0 { grid_points(&mut rng, n, 2 + trial % 5) } else { (0..n).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect() };
+            // Repeated points (distance-0 ties) as in the authors' files.
+            for i in 0..n / 10 {
+                pts[n - 1 - i] = pts[i];
+            }
+            let tree = SiteTree::new(&pts);
+            for m in [1usize, 4, 99, 499, 2000] {
+                let mapped = tree.map_nearest_unsorted(m, |id, keys| {
+                    keys.sort_unstable();
+                    (id, keys.clone())
+                });
+                let mut plain = Vec::new();
+                for (a, (id, keys)) in mapped.iter().enumerate() {
+                    assert_eq!(*id as usize, a);
+                    tree.nearest_keys_unsorted(&pts[a], a as u32, m, &mut plain);
+                    plain.sort_unstable();
+                    assert_eq!(keys, &plain, "trial {trial} m {m} point {a}");
                 }
             }
         }
