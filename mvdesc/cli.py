@@ -27,10 +27,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--out", required=True, help="the weights file to write (.pt); OUT.ckpt and OUT.curve.png beside it")
     parser.add_argument("--dim", type=int, default=32, choices=(32, 128), help="descriptor dimension")
     parser.add_argument(
-        "--tower", default="auto", choices=("auto", "light", "matchnet"),
-        help="light: TFeat-sized on 32x32 views (for the CPU); matchnet: the paper's on 64x64; auto (default): matchnet "
+        "--tower", default="auto", choices=("auto", "light", "tfeat", "matchnet"),
+        help="light: TFeat-sized on 32x32 views (for the CPU); tfeat: TFeat's own feature network (per-patch "
+        "normalisation, tanh; --init-tower loads its weights); matchnet: the paper's on 64x64; auto (default): matchnet "
         "with --device cuda, light on the CPU",
     )  # fmt: skip
+    parser.add_argument("--init-tower", default=None, help="with --tower tfeat: a TFeat state dict (e.g. tfeat/tfeat-liberty.params) to start the tower from")
     parser.add_argument("--fusion", default="frn", choices=("frn", "pool"), help="Fuseption-ResNet or view pooling alone")
     parser.add_argument("--views", type=int, default=3, help="views per keypoint (1 = single-view)")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
@@ -89,7 +91,7 @@ def run_train(args: argparse.Namespace) -> int:
         settings = TrainSettings(
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
-            threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at),
+            threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
         )  # fmt: skip
         train(
             args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius),

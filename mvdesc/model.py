@@ -3,7 +3,7 @@ fused by Fuseption-ResNet (or plain view pooling), then Conv7 and L2 normalisati
 
 Shapes: a batch of keypoints is `(B, V, S, S)` float32 grey patches, already normalised
 ((intensity - 128) / 160, see `normalise`), V = `views`, S = the tower's patch size (64 for the
-MatchNet tower, 32 for the light one). The output is `(B, dim)`, unit length.
+MatchNet tower, 32 for the light and TFeat ones). The output is `(B, dim)`, unit length.
 
 Conv7 is a 3x3, stride-2 convolution; on the towers' 8x8 maps it leaves a 4x4 map of `dim`
 channels. The paper's supplement (which we do not have) says how that map becomes one vector; we
@@ -26,7 +26,7 @@ __all__ = ["MVDesc", "ModelSpec", "TOWERS", "normalise"]
 _MEAN = 128.0
 _SCALE = 160.0
 
-TOWERS = ("matchnet", "light")
+TOWERS = ("matchnet", "light", "tfeat")
 FUSIONS = ("frn", "pool")
 
 
@@ -56,12 +56,27 @@ def _light_tower() -> nn.Sequential:
     )
 
 
+def _tfeat_tower() -> nn.Sequential:
+    # TFeat's feature network (Balntas et al. 2016, vbalnt/tfeat) without its fully connected
+    # layer: each patch normalised by its own mean and spread (InstanceNorm), so that a view's
+    # exposure and contrast do not reach the descriptor, then the light tower's two convolutions
+    # with TFeat's tanh. Its layer indices are TFeat's `features.*`, so that its published weights
+    # (trained on UBC Liberty patches) initialise it (`TrainSettings.init_tower`).
+    return nn.Sequential(
+        nn.InstanceNorm2d(1, affine=False), nn.Conv2d(1, 32, 7), nn.Tanh(), nn.MaxPool2d(2, 2),
+        nn.Conv2d(32, 64, 6), nn.Tanh(),
+    )
+
+
+_TOWER_BUILDERS = {"matchnet": _matchnet_tower, "light": _light_tower, "tfeat": _tfeat_tower}
+
+
 @dataclass(frozen=True)
 class ModelSpec:
     """Everything that fixes the architecture; saved with the weights."""
 
     dim: int = 32
-    tower: Literal["matchnet", "light"] = "light"
+    tower: Literal["matchnet", "light", "tfeat"] = "light"
     fusion: Literal["frn", "pool"] = "frn"
     views: int = 3
 
@@ -102,7 +117,7 @@ class _Fuseption(nn.Module):
 
 
 class MVDesc(nn.Module):
-    """MVDesc: `MVDesc(dim=32 | 128, tower="matchnet" | "light", fusion="frn" | "pool", views=3)`.
+    """MVDesc: `MVDesc(dim=32 | 128, tower="matchnet" | "light" | "tfeat", fusion="frn" | "pool", views=3)`.
 
     `fusion="pool"` is the paper's view-pooling ablation (element-wise max over views, no
     Fuseption branch); `views=1` is a single-view descriptor with the same tower and Conv7 (the
@@ -112,13 +127,13 @@ class MVDesc(nn.Module):
     def __init__(
         self,
         dim: int = 32,
-        tower: Literal["matchnet", "light"] = "light",
+        tower: Literal["matchnet", "light", "tfeat"] = "light",
         fusion: Literal["frn", "pool"] = "frn",
         views: int = 3,
     ) -> None:
         super().__init__()
         self.spec = ModelSpec(dim=dim, tower=tower, fusion=fusion, views=views)
-        self.tower = _matchnet_tower() if tower == "matchnet" else _light_tower()
+        self.tower = _TOWER_BUILDERS[tower]()
         channels = 64
         self.fuseption = _Fuseption(channels, views) if fusion == "frn" else None
         # Conv7: no activation; its channels are the descriptor.

@@ -31,6 +31,9 @@ class TrainSettings:
     threads: int | None = None
     keep_at: tuple[int, ...] = ()
     """Steps at which a copy of the weights is kept as `OUT@STEP.pt` (equal-budget comparisons)."""
+    init_tower: str | None = None
+    """A TFeat state dict (`features.*` keys, e.g. `tfeat-liberty.params`) whose feature network
+    initialises the tower before step 0; only for `tower="tfeat"`. Fusion and Conv7 start random."""
 
     def __post_init__(self) -> None:
         for name, low in (("steps", 1), ("batch", 2), ("epoch_steps", 1), ("checkpoint_every", 1), ("ref_stride", 1), ("points_per_ref", 1), ("min_views", 2)):
@@ -45,5 +48,7 @@ class TrainSettings:
             raise ValueError(f"max_minutes: expected a positive number or None, got {self.max_minutes!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"threads: expected an int >= 1 or None, got {self.threads!r}")
+        if self.init_tower is not None and not isinstance(self.init_tower, str):
+            raise ValueError(f"init_tower: expected a path (str) or None, got {self.init_tower!r}")
         if not 0 < self.validation_fraction < 1:
             raise ValueError(f"validation_fraction: expected a number in (0, 1), got {self.validation_fraction!r}")

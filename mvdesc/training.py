@@ -311,6 +311,8 @@ def train(
     val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1)
     val_batches = [val_sampler.batch(min(256, len(val_tracks.points)), augment=False) for _ in range(4)]
     model = MVDesc(**spec.to_dict()).to(device)
+    if settings.init_tower is not None and not resume:
+        _init_tower(model, settings.init_tower, log)
     if settings.optimizer == "sgd":
         optimizer: torch.optim.Optimizer = torch.optim.SGD(
             model.parameters(), lr=settings.lr, momentum=settings.momentum, weight_decay=settings.weight_decay
@@ -385,6 +387,21 @@ def train(
     metadata = _write_weights(out, model, spec, patch_settings, settings, data, frame_ids, step, trained_seconds + time.monotonic() - started,
                               {**smoothed, **final}, len(train_tracks.points), len(val_tracks.points), device, log)
     return metadata
+
+
+def _init_tower(model: MVDesc, path: str, log: Any) -> None:
+    """Loads a TFeat state dict's feature network into `model.tower` (strict: every weight)."""
+    if model.spec.tower != "tfeat":
+        raise ValueError(f"init_tower: TFeat weights fit only tower='tfeat', not tower={model.spec.tower!r}")
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"init_tower: no such file {path!r}")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        features = {k[len("features."):]: v for k, v in state.items() if k.startswith("features.")}
+        model.tower.load_state_dict(features, strict=True)
+    except Exception as error:
+        raise ValueError(f"init_tower: {path!r} is not a TFeat state dict with `features.*` weights ({type(error).__name__}: {error})") from error
+    log(f"tower initialised from {path} ({len(features)} tensors)")
 
 
 def _write_weights(

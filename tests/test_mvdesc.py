@@ -16,7 +16,7 @@ from mvdesc.patches import PatchSettings, choose_views, multiview_patches, visib
 from conftest import require_data  # noqa: E402
 
 
-@pytest.mark.parametrize("tower,size", [("light", 32), ("matchnet", 64)])
+@pytest.mark.parametrize("tower,size", [("light", 32), ("tfeat", 32), ("matchnet", 64)])
 @pytest.mark.parametrize("dim", [32, 128])
 @pytest.mark.parametrize("fusion,views", [("frn", 3), ("pool", 3), ("frn", 1)])
 def test_model_gives_exactly_dim_unit_vectors(tower, size, dim, fusion, views):
@@ -112,6 +112,36 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     assert more["training"]["steps"] == 30
     described = mvdesc.Describer(out).describe_patches(torch.rand(4, 3, 32, 32) * 255)
     assert described.shape == (4, 32)
+
+
+def test_tfeat_tower_starts_from_tfeat_and_ignores_exposure(tmp_path):
+    path = require_data("tfeat") / "tfeat-liberty.params"
+    from mvdesc.inference import TFeat
+    from mvdesc.model import ModelSpec
+    from mvdesc.settings import TrainSettings
+    from mvdesc.training import _init_tower
+
+    model = MVDesc(tower="tfeat").eval()
+    _init_tower(model, str(path), lambda m: None)
+    reference = TFeat()
+    reference.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    patches = torch.rand(6, 1, 32, 32) * 255
+    # The tower is TFeat's feature network with TFeat's weights: the same maps on the same patches.
+    assert torch.allclose(model.tower(patches), reference.features(patches), atol=1e-5)
+    # Per-patch normalisation: a view's exposure and contrast change nothing.
+    views = torch.rand(4, 3, 32, 32) * 100
+    assert torch.allclose(model(views), model(views * 1.7 + 30), atol=1e-4)
+    with pytest.raises(ValueError, match="init_tower: TFeat weights fit only tower='tfeat'"):
+        _init_tower(MVDesc(tower="light"), str(path), lambda m: None)
+    with pytest.raises(FileNotFoundError, match="init_tower: no such file"):
+        _init_tower(model, str(tmp_path / "none.params"), lambda m: None)
+    corrupt = tmp_path / "corrupt.params"
+    torch.save({"conv.weight": torch.zeros(1)}, corrupt)
+    with pytest.raises(ValueError, match="init_tower: .* is not a TFeat state dict"):
+        _init_tower(model, str(corrupt), lambda m: None)
+    with pytest.raises(ValueError, match="init_tower: expected a path"):
+        TrainSettings(init_tower=3)  # type: ignore[arg-type]
+    assert ModelSpec(tower="tfeat").patch_size == 32
 
 
 def test_shipped_weights_load_and_are_small():
