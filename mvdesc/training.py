@@ -301,6 +301,10 @@ def train(
     if settings.threads:
         torch.set_num_threads(settings.threads)
     torch.manual_seed(settings.seed)
+    model = MVDesc(**spec.to_dict()).to(device)
+    if settings.init_tower is not None and not resume:
+        # Before the frames and tracks (minutes): a wrong --init-tower fails at once.
+        _init_tower(model, settings.init_tower, log)
     frames = load_frames(data, frame_ids, depth_scale=depth_scale)
     log(f"frames: {len(frames.frame_ids)} from {data} ({frame_ids.start}:{frame_ids.stop})")
     tracks = build_tracks(frames, settings, patch_settings, spec.views, log)
@@ -310,9 +314,6 @@ def train(
     sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed)
     val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1)
     val_batches = [val_sampler.batch(min(256, len(val_tracks.points)), augment=False) for _ in range(4)]
-    model = MVDesc(**spec.to_dict()).to(device)
-    if settings.init_tower is not None and not resume:
-        _init_tower(model, settings.init_tower, log)
     if settings.optimizer == "sgd":
         optimizer: torch.optim.Optimizer = torch.optim.SGD(
             model.parameters(), lr=settings.lr, momentum=settings.momentum, weight_decay=settings.weight_decay

@@ -219,6 +219,13 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "--data: no such folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train-mvdesc", "--data", str(tmp_path), "--frames", "10:5", "--out", str(tmp_path / "w.pt")])
+    # A wrong --init-tower fails before any frame is read (tmp_path holds no frames at all).
+    base = ["train-mvdesc", "--data", str(tmp_path), "--frames", "0:10", "--quiet"]
+    assert main([*base, "--out", str(tmp_path / "a.pt"), "--tower", "tfeat", "--init-tower", str(tmp_path / "none.params")]) == 2
+    assert "init_tower: no such file" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "b.pt"), "--tower", "light", "--init-tower", str(cloud)]) == 2
+    assert "TFeat weights fit only tower='tfeat'" in capsys.readouterr().err
+    assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
 
 
 def test_average_precision_and_hpatches_maps():
