@@ -31,7 +31,7 @@ use crate::graph::MatchGraph;
 use crate::neighbors::{dist2, key, SiteTree};
 use crate::rmbp::RmbpResult;
 use crate::{EngineError, Point3};
-use std::collections::HashSet;
+use rayon::prelude::*;
 
 /// Options of [`authors_rmbp`]; `None` k and l are derived from N as the authors do.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -63,68 +63,100 @@ fn invalid(name: &'static str, value: impl std::fmt::Display, expected: &str) ->
     EngineError::OutOfRange { name, value: value.to_string(), expected: expected.to_string() }
 }
 
-/// Per point: its `k` nearest other points in (distance, index) order, and the key (squared
-/// distance, index) of its `(l - 1)`-th, the last of its l-list: `j` is in `i`'s l-list exactly
-/// when `key(d2(i, j), j)` is at most that. (Storing the lists took 38 MB per cloud at 19,350
-/// matches, and keeping them sorted while searching took 5.7 of the 7.0 s.)
-fn neighbour_summaries(points: &[Point3], k: usize, l: usize) -> (Vec<Vec<u32>>, Vec<u128>) {
-    let tree = SiteTree::new(points);
-    tree.map_nearest_unsorted(l - 1, |_, keys| {
-        let last = keys.iter().copied().max().unwrap_or(0);
-        let k = k.min(keys.len());
-        if k > 0 && k < keys.len() {
-            keys.select_nth_unstable(k - 1);
-        }
-        let first = &mut keys[..k];
-        first.sort_unstable();
-        (first.iter().map(|&key| key as u32).collect::<Vec<u32>>(), last)
-    })
-    .into_iter()
-    .unzip()
+/// Per point, its `k` nearest other points in (distance, index) order.
+fn nearest_lists(tree: &SiteTree<'_>, points: &[Point3], k: usize) -> Vec<Vec<u32>> {
+    points
+        .par_iter()
+        .enumerate()
+        .with_min_len(256)
+        .map_init(Vec::new, |keys, (i, p)| {
+            tree.nearest_keys(p, i as u32, k, keys);
+            keys.iter().map(|&key| key as u32).collect()
+        })
+        .collect()
+}
+
+/// Whether `j` is in `i`'s l-list of its cloud (among its `l - 1` nearest others, ties by
+/// index): fewer than `l - 1` others are nearer than `j` by (distance, index). A rank count
+/// instead of the lists themselves (storing them took 38 MB per cloud at 19,350 matches; the
+/// l = 500 queries, even unsorted, were 80% of the preset's time at 38,550), asked only for the
+/// at most `2 k` pairs a node's incompatible test needs.
+struct ListTest<'a> {
+    tree: SiteTree<'a>,
+    points: &'a [Point3],
+    position: Vec<u32>,
+    l: usize,
+}
+
+impl<'a> ListTest<'a> {
+    fn new(points: &'a [Point3], l: usize) -> ListTest<'a> {
+        let tree = SiteTree::new(points);
+        let position = tree.position_of_ids();
+        ListTest { tree, points, position, l }
+    }
+
+    fn contains(&self, i: usize, j: u32) -> bool {
+        let (q, limit) = (&self.points[i], self.l - 1);
+        let bound = key(dist2(q, &self.points[j as usize]), j);
+        self.tree.count_below(q, self.position[i] as usize, bound, limit) < limit
+    }
 }
 
 /// The authors' RMBP graph (steps 1-4 of the module doc) over all matches.
 pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usize, l: usize, max_compatible: usize, max_incompatible: usize) -> MatchGraph {
+    assert!(0 < k && k < l, "authors_graph: needs 1 <= k < l, got k = {k}, l = {l}");
     let n = points_source.len();
     let t0 = std::time::Instant::now();
-    let (near_s, last_s) = neighbour_summaries(points_source, k, l);
-    let (near_t, last_t) = neighbour_summaries(points_target, k, l);
+    let (test_s, test_t) = rayon::join(|| ListTest::new(points_source, l), || ListTest::new(points_target, l));
+    let (near_s, near_t) = rayon::join(|| nearest_lists(&test_s.tree, points_source, k), || nearest_lists(&test_t.tree, points_target, k));
     let t_lists = t0.elapsed();
-    let mut compatible: Vec<(u32, u32)> = Vec::new();
-    let mut incompatible: Vec<(u32, u32)> = Vec::new();
-    for i in 0..n {
-        let first_s: &[u32] = &near_s[i];
-        let first_t: &[u32] = &near_t[i];
-        let in_s = |j: &u32| key(dist2(&points_source[i], &points_source[*j as usize]), *j) <= last_s[i];
-        let in_t = |j: &u32| key(dist2(&points_target[i], &points_target[*j as usize]), *j) <= last_t[i];
-        let mut both: Vec<u32> = first_s.iter().copied().filter(|j| first_t.contains(j)).collect();
-        both.sort_unstable();
-        for &j in both.iter().take(max_compatible) {
-            compatible.push((i as u32, j));
-        }
-        let mut union: Vec<u32> = first_s.iter().chain(first_t).copied().collect();
-        union.sort_unstable();
-        union.dedup();
-        let contradicted = union
-            .into_iter()
-            .filter(|j| (first_s.contains(j) && !in_t(j)) || (first_t.contains(j) && !in_s(j)));
-        for j in contradicted.take(max_incompatible) {
-            incompatible.push((i as u32, j));
-        }
-    }
-    let key = |(a, b): (u32, u32)| if a < b { (a, b) } else { (b, a) };
-    let mut joined: HashSet<(u32, u32)> = HashSet::new();
-    let mut edges: Vec<(u32, u32, bool)> = Vec::new();
-    for (pairs, kind) in [(compatible, true), (incompatible, false)] {
-        for pair in pairs {
-            let (a, b) = key(pair);
-            if joined.insert((a, b)) {
-                edges.push((a, b, kind));
-            }
-        }
-    }
+    // Each node's candidates (steps 2 and 3), in parallel; the edges are then joined in node order.
+    let candidates: Vec<(Vec<u32>, Vec<u32>)> = (0..n)
+        .into_par_iter()
+        .with_min_len(256)
+        .map(|i| {
+            let (first_s, first_t) = (&near_s[i][..], &near_t[i][..]);
+            let mut both: Vec<u32> = first_s.iter().copied().filter(|j| first_t.contains(j)).collect();
+            both.sort_unstable();
+            both.truncate(max_compatible);
+            let mut union: Vec<u32> = first_s.iter().chain(first_t).copied().collect();
+            union.sort_unstable();
+            union.dedup();
+            // Among i's first k in one cloud and absent from its l-list in the other (a match in
+            // both first-k lists is in both l-lists, as k < l).
+            let contradicted: Vec<u32> = union
+                .into_iter()
+                .filter(|&j| {
+                    let (in_s, in_t) = (first_s.contains(&j), first_t.contains(&j));
+                    (in_s && !in_t && !test_t.contains(i, j)) || (in_t && !in_s && !test_s.contains(i, j))
+                })
+                .take(max_incompatible)
+                .collect();
+            (both, contradicted)
+        })
+        .collect();
+    let t_candidates = t0.elapsed();
+    // Step 4: one undirected edge per pair; a pair that is compatible from either end is
+    // compatible (every compatible edge is added before the incompatible ones). Sorting by
+    // (pair, incompatible) and keeping each pair's first does that without a hash set.
+    let undirected = |i: usize, j: u32, compatible: bool| {
+        let (a, b) = if (i as u32) < j { (i as u32, j) } else { (j, i as u32) };
+        (a, b, compatible)
+    };
+    let mut edges: Vec<(u32, u32, bool)> = candidates
+        .iter()
+        .enumerate()
+        .flat_map(|(i, (both, contradicted))| both.iter().map(move |&j| undirected(i, j, true)).chain(contradicted.iter().map(move |&j| undirected(i, j, false))))
+        .collect();
+    edges.par_sort_unstable_by_key(|&(a, b, compatible)| (a, b, !compatible));
+    edges.dedup_by_key(|e| (e.0, e.1));
     if crate::profile::profiling() {
-        eprintln!("authors graph n={n} k={k} l={l}: lists {:.2} ms, edges {:.2} ms", t_lists.as_secs_f64() * 1e3, (t0.elapsed() - t_lists).as_secs_f64() * 1e3);
+        eprintln!(
+            "authors graph n={n} k={k} l={l}: trees and k-NN {:.2} ms, candidates and l-list tests {:.2} ms, edges joined {:.2} ms",
+            t_lists.as_secs_f64() * 1e3,
+            (t_candidates - t_lists).as_secs_f64() * 1e3,
+            (t0.elapsed() - t_candidates).as_secs_f64() * 1e3
+        );
     }
     let mut graph = MatchGraph::from_edges(n, &edges);
     graph.num_compatible = edges.iter().filter(|e| e.2).count();
@@ -176,11 +208,23 @@ pub fn authors_rmbp(
     // distance 0, ties by index). Dropping the matches that repeat a point, as an earlier reading
     // did, left 668 of the 750 rows of the authors' published 1/4 file and kept 89 where their
     // program keeps 149; on all rows this graph keeps those 149 (146 true).
+    let t0 = std::time::Instant::now();
     let graph = authors_graph(points_source, points_target, k, l, config.max_compatible, config.max_incompatible);
+    let t_graph = t0.elapsed();
     let lambda = simon_lambda(graph.max_degree);
     let unary: Vec<f64> = (0..n).map(|i| unary_log_odds(prior.map_or(0.5, |p| p[i]))).collect();
     // tolerance 0: every sweep runs, as in the authors' program.
     let out = belief_propagation(&graph, &unary, &BpOptions { lambda, max_iterations: config.iterations, tolerance: 0.0 });
+    if crate::profile::profiling() {
+        eprintln!(
+            "authors n={n}: graph {:.2} ms, bp {:.2} ms ({} sweeps, {} slots, max degree {})",
+            t_graph.as_secs_f64() * 1e3,
+            (t0.elapsed() - t_graph).as_secs_f64() * 1e3,
+            out.iterations,
+            graph.neighbors.len(),
+            graph.max_degree
+        );
+    }
     let belief = out.belief;
     let inliers = belief.iter().map(|&b| b >= config.belief_threshold).collect();
     Ok(RmbpResult {
@@ -213,7 +257,7 @@ mod tests {
     }
 
     #[test]
-    fn neighbour_summaries_match_brute_force() {
+    fn first_k_and_l_list_tests_match_brute_force() {
         let mut rng = Rng::new(7);
         let mut pts: Vec<Point3> = (0..400).map(|_| [rng.uniform(), rng.uniform(), rng.uniform()]).collect();
         // Repeated points and a grid of exact distance ties, as the authors' files have.
@@ -223,13 +267,17 @@ mod tests {
         for i in 0..27 {
             pts[350 + i] = [(i % 3) as f64 * 0.01, (i / 3 % 3) as f64 * 0.01, (i / 9) as f64 * 0.01];
         }
-        for &(k, l) in &[(5usize, 100usize), (1, 2), (5, 400)] {
+        for &(k, l) in &[(5usize, 100usize), (1, 2), (5, 400), (3, 399)] {
             let brute = brute_lists(&pts, l);
-            let (near, last) = neighbour_summaries(&pts, k, l);
+            let test = ListTest::new(&pts, l);
+            let near = nearest_lists(&test.tree, &pts, k);
             for i in 0..pts.len() {
                 assert_eq!(near[i], brute[i][..k]);
-                let j = *brute[i].last().unwrap();
-                assert_eq!(last[i], key(dist2(&pts[i], &pts[j as usize]), j), "point {i}, k {k}, l {l}");
+                for j in 0..pts.len() as u32 {
+                    if j as usize != i {
+                        assert_eq!(test.contains(i, j), brute[i].contains(&j), "point {i}, other {j}, l {l}");
+                    }
+                }
             }
         }
     }
@@ -244,7 +292,7 @@ mod tests {
         ps[5] = ps[4];
         // Repeated rows are each other's nearest (distance 0), so a repeated true match supports
         // itself, as in the authors' program.
-        let (near, _) = neighbour_summaries(&ps, 5, 100);
+        let near = nearest_lists(&SiteTree::new(&ps), &ps, 5);
         assert_eq!(near[4][0], 5);
         assert_eq!(near[5][0], 4);
         let out = authors_rmbp(&ps, &ps, None, &AuthorsConfig::default()).unwrap();

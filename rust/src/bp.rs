@@ -9,16 +9,18 @@
 //! * `F+ = [[1, 1], [1, λ]]`: `m_ij ∝ [1, 1 + (λ - 1) s]`, so `μ_ij = ln(1 + (λ - 1) s)`;
 //! * `F- = [[λ, λ], [λ, 1]]`: `m_ij ∝ [λ, λ - (λ - 1) s]`, so `μ_ij = ln(1 - (1 - 1/λ) s)`;
 //!
-//! both computed with `ln_1p`, bounded by `|μ| <= ln λ`, and exact for `u = ±∞` (prior 0 or 1,
-//! where `s` is exactly 0 or 1). The belief (eq. 8) is `b_i(1) = σ(u_i + Σ_{k ∈ ∂i} μ_ki)`.
-//! Nothing is multiplied, so node degrees in the hundreds (or thousands) cannot under- or
-//! overflow.
+//! bounded by `|μ| <= ln λ`, and exact for `u = ±∞` (prior 0 or 1, where `s` is exactly 0 or
+//! 1). The belief (eq. 8) is `b_i(1) = σ(u_i + Σ_{k ∈ ∂i} μ_ki)`. A message is stored as
+//! `v = c s` (`c = λ - 1` or `1/λ - 1`, so `μ = ln(1 + v)`), which lets a sweep run without a
+//! transcendental function per edge (see [`belief_propagation`]); the products that replace
+//! the sums are folded into logarithms before they can leave f64's range, so node degrees in
+//! the thousands cannot under- or overflow.
 //!
 //! Updates are synchronous (Jacobi): sweep t + 1 reads only sweep t's messages, each node writes
-//! only its own incoming slots and sums them in slot order, so the result is bit-identical for
-//! any number of threads. Messages start at `[0.5, 0.5]` (μ = 0) as in the paper. Messages are
-//! stored as `f32` (4 bytes per directed edge and buffer; the belief tolerance is ~1e-3, far above
-//! f32 resolution); all arithmetic is `f64`.
+//! only its own incoming slots and combines them in slot order, so the result is bit-identical for
+//! any number of threads. Messages start at `[0.5, 0.5]` (μ = 0, v = 0) as in the paper. Messages
+//! are stored as `f32` (4 bytes per directed edge and buffer; the belief tolerance is ~1e-3, far
+//! above f32 resolution); all arithmetic is `f64`.
 
 use crate::graph::MatchGraph;
 use rayon::prelude::*;
@@ -79,11 +81,18 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
     // Coefficient per edge kind: μ = ln(1 + c σ(h)).
     let c_plus = opts.lambda - 1.0;
     let c_minus = 1.0 / opts.lambda - 1.0;
+    // Messages are kept as `v = c σ(h)` (μ = ln(1 + v)), so that a sweep needs no
+    // transcendental function per edge slot: with `E_j = exp(-field_j)` once per node, the
+    // cavity's `exp(-h) = E_j (1 + v_ij)` (i's own message to j divided out), `σ(h) =
+    // 1 / (1 + E_j (1 + v_ij))`, and a node's field is `u_i + ln Π (1 + v)`, one logarithm per
+    // node. (An `exp` and a `ln_1p` per slot were 80% of the authors' preset's BP, 20 sweeps of
+    // 495,098 slots at 38,550 matches.) Exact at the ends: E = 0 or ∞ gives σ = 1 or 0.
     let mut msg = vec![0f32; slots];
     let mut next = vec![0f32; slots];
     // Field (log-odds of the belief) with all messages at 0.
     let mut field: Vec<f64> = unary.to_vec();
     let mut next_field = vec![0f64; n];
+    let mut decay: Vec<f64> = field.iter().map(|&f| (-f).exp()).collect();
     let bounds: Vec<usize> = (0..n).step_by(CHUNK).chain(std::iter::once(n)).collect();
     let mut iterations = 0;
     let mut converged = false;
@@ -98,7 +107,7 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
             parts.push(head);
             rest = tail;
         }
-        let (msg_r, field_r) = (&msg, &field);
+        let (msg_r, field_r, decay_r) = (&msg, &field, &decay);
         let delta = parts
             .into_par_iter()
             .zip(next_field.par_chunks_mut(CHUNK))
@@ -109,17 +118,23 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
                 let mut delta = 0f64;
                 for (di, f) in fout.iter_mut().enumerate() {
                     let i = first + di;
-                    let mut sum = 0f64;
+                    let (mut product, mut logs) = (1f64, 0f64);
                     for e in graph.slots(i) {
                         let j = graph.neighbors[e] as usize;
-                        // Cavity of j without i: j's field minus what i sent it.
-                        let h = field_r[j] - msg_r[graph.reverse[e] as usize] as f64;
+                        let back = 1.0 + msg_r[graph.reverse[e] as usize] as f64;
                         let cf = if graph.compatible[e] { c_plus } else { c_minus };
-                        let mu = (cf * sigmoid(h)).ln_1p() as f32;
-                        out[e - base] = mu;
-                        sum += mu as f64;
+                        let v = (cf / (1.0 + decay_r[j] * back)) as f32;
+                        out[e - base] = v;
+                        product *= 1.0 + v as f64;
+                        // Each factor is in [1/λ, λ]; with a large user λ and thousands of
+                        // edges the product could leave f64's range, so it is folded into a sum
+                        // of logarithms first.
+                        if !(1e-150..=1e150).contains(&product) {
+                            logs += product.ln();
+                            product = 1.0;
+                        }
                     }
-                    *f = unary[i] + sum;
+                    *f = unary[i] + (logs + product.ln());
                     delta = delta.max((sigmoid(*f) - sigmoid(field_r[i])).abs());
                 }
                 delta
@@ -127,6 +142,7 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
             .reduce(|| 0.0, f64::max);
         std::mem::swap(&mut msg, &mut next);
         std::mem::swap(&mut field, &mut next_field);
+        decay.par_iter_mut().zip(field.par_iter()).with_min_len(4096).for_each(|(d, &f)| *d = (-f).exp());
         if delta <= opts.tolerance {
             converged = true;
             break;

@@ -324,6 +324,82 @@ impl<'a> SiteTree<'a> {
         done.into_iter().map(|(_, value)| value).collect()
     }
 
+    /// Tree position of every index: `position_of_ids()[i]` holds `i`'s point (for
+    /// [`SiteTree::count_below`]).
+    pub(crate) fn position_of_ids(&self) -> Vec<u32> {
+        let mut position = vec![0u32; self.ids.len()];
+        for (t, &id) in self.ids.iter().enumerate() {
+            position[id as usize] = t as u32;
+        }
+        position
+    }
+
+    /// How many points other than the one at tree position `exclude_t` have a [`key`] (squared
+    /// distance to `query`, index) below `bound`, counted up to `limit` (the count stops there).
+    /// `j` is among `i`'s `m` nearest others exactly when fewer than `m` others are below `j`'s
+    /// key, which this answers without listing the m: a subtree whose box lies wholly closer
+    /// than the bound counts whole, one wholly farther is skipped, and only leaves across the
+    /// bound's sphere are scanned; a far `j` reaches `limit` after a few subtrees.
+    pub(crate) fn count_below(&self, query: &Point3, exclude_t: usize, bound: u128, limit: usize) -> usize {
+        if self.nodes.is_empty() || limit == 0 {
+            return 0;
+        }
+        let d_bound = unkey(bound).0;
+        let leaf = self.leaf_at(query);
+        let mut count = 0;
+        self.count_node(leaf, query, exclude_t, bound, d_bound, limit, &mut count);
+        let mut node = leaf;
+        while count < limit && self.parent[node] != u32::MAX {
+            let up = &self.nodes[self.parent[node] as usize];
+            let other = if up.left as usize == node { up.right } else { up.left } as usize;
+            self.count_node(other, query, exclude_t, bound, d_bound, limit, &mut count);
+            node = self.parent[node] as usize;
+        }
+        count.min(limit)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn count_node(&self, node: usize, q: &Point3, exclude_t: usize, bound: u128, d_bound: f64, limit: usize, count: &mut usize) {
+        if *count >= limit || self.box_dist2(node, q) > d_bound {
+            return;
+        }
+        let nd = &self.nodes[node];
+        let (lo, hi) = (nd.lo as usize, nd.hi as usize);
+        // Rounding is monotone, so no point's computed distance exceeds its box's computed
+        // farthest distance: a box wholly below the bound's distance holds only points below it.
+        if self.box_far_dist2(node, q) < d_bound {
+            *count += hi - lo - (lo..hi).contains(&exclude_t) as usize;
+            return;
+        }
+        if nd.left == u32::MAX {
+            let (xs, ys, zs) = (&self.axes[0][lo..hi], &self.axes[1][lo..hi], &self.axes[2][lo..hi]);
+            let mut c = 0;
+            for l in 0..hi - lo {
+                let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
+                let below = key(dx * dx + dy * dy + dz * dz, self.ids[lo + l]) < bound;
+                c += (below && lo + l != exclude_t) as usize;
+            }
+            *count += c;
+            return;
+        }
+        let (a, b) = (nd.left as usize, nd.right as usize);
+        let (first, second) = if self.box_dist2(a, q) <= self.box_dist2(b, q) { (a, b) } else { (b, a) };
+        self.count_node(first, q, exclude_t, bound, d_bound, limit, count);
+        self.count_node(second, q, exclude_t, bound, d_bound, limit, count);
+    }
+
+    /// Squared distance from `q` to the farthest corner of node's bounding box.
+    #[inline]
+    fn box_far_dist2(&self, node: usize, q: &Point3) -> f64 {
+        let nd = &self.nodes[node];
+        let mut d2 = 0.0;
+        for d in 0..3 {
+            let e = (q[d] - nd.bmin[d]).abs().max((nd.bmax[d] - q[d]).abs());
+            d2 += e * e;
+        }
+        d2
+    }
+
     /// [`SiteTree::nearest_keys`] for the tree's own point at tree position `t`, excluding it
     /// (its leaf is known: no descent).
     fn nearest_keys_of(&self, t: usize, m: usize, out: &mut Vec<u128>) {
