@@ -261,9 +261,10 @@ impl<'a> SiteTree<'a> {
     }
 
     /// The `m` nearest positions to `query` other than index `exclude`, as [`key`]s in no
-    /// particular order: the same set as [`SiteTree::nearest_keys`], for large `m` (the authors'
-    /// l = 100..500 lists), where keeping the list sorted while searching costs O(m) per
-    /// insertion. Candidates go into a buffer that is cut back to the best `m` by one selection
+    /// particular order: the same set as [`SiteTree::nearest_keys`], for large `m` (an l-list
+    /// of l = 100..500), where keeping the list sorted while searching costs O(m) per
+    /// insertion; for all of a tree's own points at once, [`SiteTree::map_nearest_unsorted`]
+    /// is faster. Candidates go into a buffer that is cut back to the best `m` by one selection
     /// whenever it holds `2 m` (amortised O(1) per candidate); until the first cut nothing is
     /// pruned, and after it the bound is the m-th key of the last cut (never below the true one).
     pub fn nearest_keys_unsorted(&self, query: &Point3, exclude: u32, m: usize, out: &mut Vec<u128>) {

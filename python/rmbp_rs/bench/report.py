@@ -361,6 +361,8 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs). `mvdesc-32-pool` (view "
         "pooling) had the shipped model's budget; `mvdesc-32-step400` (the shipped run's snapshot) and "
         "`mvdesc-32-pool-step400` (a 400-step view-pooling run) have the budget of `mvdesc-128` and `mvdesc-32-single`; "
+        "`mvdesc-32-tfeat` is the shipped model's architecture on TFeat's tower, started from TFeat's Liberty weights "
+        "(80 minutes, so less than the shipped model's 100), `mvdesc-32-tfeat-step400` its step-400 copy; "
         "`mvdesc+fpfh` unites both "
         "descriptors' putative matches before the filter.",
         "",
