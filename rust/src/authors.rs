@@ -95,10 +95,22 @@ impl<'a> ListTest<'a> {
         ListTest { tree, points, position, l }
     }
 
+    #[cfg(test)]
     fn contains(&self, i: usize, j: u32) -> bool {
         let (q, limit) = (&self.points[i], self.l - 1);
         let bound = key(dist2(q, &self.points[j as usize]), j);
         self.tree.count_below(q, self.position[i] as usize, bound, limit) < limit
+    }
+
+    /// The matches of `others` that are not in `i`'s l-list. They are tested nearest first: the
+    /// list is a prefix of the (distance, index) order, so once one is outside, every farther
+    /// one is too (an outlier's candidates usually need one count, not five).
+    fn outside(&self, i: usize, others: &[u32]) -> Vec<u32> {
+        let (q, limit) = (&self.points[i], self.l - 1);
+        let mut keyed: Vec<(u128, u32)> = others.iter().map(|&j| (key(dist2(q, &self.points[j as usize]), j), j)).collect();
+        keyed.sort_unstable();
+        let first_out = keyed.iter().position(|&(bound, _)| self.tree.count_below(q, self.position[i] as usize, bound, limit) >= limit).unwrap_or(keyed.len());
+        keyed[first_out..].iter().map(|&(_, j)| j).collect()
     }
 }
 
@@ -124,12 +136,13 @@ pub fn authors_graph(points_source: &[Point3], points_target: &[Point3], k: usiz
             union.dedup();
             // Among i's first k in one cloud and absent from its l-list in the other (a match in
             // both first-k lists is in both l-lists, as k < l).
+            let only_s: Vec<u32> = first_s.iter().copied().filter(|j| !first_t.contains(j)).collect();
+            let only_t: Vec<u32> = first_t.iter().copied().filter(|j| !first_s.contains(j)).collect();
+            let far_t = test_t.outside(i, &only_s);
+            let far_s = test_s.outside(i, &only_t);
             let contradicted: Vec<u32> = union
                 .into_iter()
-                .filter(|&j| {
-                    let (in_s, in_t) = (first_s.contains(&j), first_t.contains(&j));
-                    (in_s && !in_t && !test_t.contains(i, j)) || (in_t && !in_s && !test_s.contains(i, j))
-                })
+                .filter(|j| far_t.contains(j) || far_s.contains(j))
                 .take(max_incompatible)
                 .collect();
             (both, contradicted)
@@ -278,6 +291,13 @@ mod tests {
                         assert_eq!(test.contains(i, j), brute[i].contains(&j), "point {i}, other {j}, l {l}");
                     }
                 }
+                // Nearest-first with the early stop gives the same answer as testing each.
+                let others: Vec<u32> = (0..8).map(|_| rng.below(pts.len()) as u32).filter(|&j| j as usize != i).collect();
+                let mut outside = test.outside(i, &others);
+                let mut want: Vec<u32> = others.iter().copied().filter(|j| !brute[i].contains(j)).collect();
+                outside.sort_unstable();
+                want.sort_unstable();
+                assert_eq!(outside, want, "point {i}, l {l}");
             }
         }
     }

@@ -138,17 +138,38 @@ impl MatchGraph {
 
     /// Builds the CSR form from undirected edges (each pair once, `i != j`, no duplicates).
     pub fn from_edges(n: usize, edges: &[(u32, u32, bool)]) -> MatchGraph {
-        let mut rows: Vec<Vec<(u32, bool)>> = vec![Vec::new(); n];
-        for &(i, j, c) in edges {
+        // Counting sort into CSR slots, then each row sorted (a vector per node took 70 ms of
+        // the authors' preset at 38,550 matches).
+        let mut offsets = vec![0u32; n + 1];
+        for &(i, j, _) in edges {
             assert!(i != j && (i as usize) < n && (j as usize) < n, "bad edge ({i}, {j})");
-            rows[i as usize].push((j, c));
-            rows[j as usize].push((i, c));
+            offsets[i as usize + 1] += 1;
+            offsets[j as usize + 1] += 1;
         }
-        for r in &mut rows {
-            r.sort_unstable();
-            r.dedup();
+        for i in 0..n {
+            offsets[i + 1] = offsets[i].checked_add(offsets[i + 1]).expect("more than 2^32 directed edges");
         }
-        from_rows(&rows, true)
+        let mut fill = offsets.clone();
+        let mut slots = vec![(0u32, false); offsets[n] as usize];
+        for &(i, j, c) in edges {
+            for (a, b) in [(i, j), (j, i)] {
+                slots[fill[a as usize] as usize] = (b, c);
+                fill[a as usize] += 1;
+            }
+        }
+        let mut rows: Vec<&mut [(u32, bool)]> = Vec::with_capacity(n);
+        let mut rest = &mut slots[..];
+        for i in 0..n {
+            let (row, tail) = rest.split_at_mut((offsets[i + 1] - offsets[i]) as usize);
+            rows.push(row);
+            rest = tail;
+        }
+        rows.into_par_iter().with_min_len(1024).for_each(|row| {
+            row.sort_unstable();
+            assert!(row.windows(2).all(|w| w[0].0 != w[1].0), "from_edges: a pair listed twice");
+        });
+        let (neighbors, compatible) = slots.into_iter().unzip();
+        finish(offsets, neighbors, compatible, true)
     }
 }
 
