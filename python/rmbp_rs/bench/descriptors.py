@@ -31,9 +31,9 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # `mvdesc-32-pool` (view pooling, no Fuseption branch) had the default's full budget (3,983 steps);
 # `mvdesc-32-step400` (the default run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
 # view pooling, same settings) have the budget of `mvdesc-128` and `mvdesc-32-single`, so that every
-# ablation has a same-budget reference. `mvdesc-32-tfeat` is the default's architecture on TFeat's
-# tower (per-patch normalisation, tanh), started from TFeat's Liberty weights (80 minutes, same
-# settings otherwise); `mvdesc-32-tfeat-step400` its step-400 copy, against `mvdesc-32-step400`.
+# ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is the default's architecture on
+# TFeat's tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400
+# of a run with the default's settings: against `mvdesc-32-step400`, what the start is worth.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),
     "mvdesc-32": ("mvdesc-32",),
@@ -42,7 +42,6 @@ DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "mvdesc-32-pool": ("mvdesc-32-pool",),
     "mvdesc-32-pool-step400": ("mvdesc-32-pool-step400",),
     "mvdesc-32-single": ("mvdesc-32-single",),
-    "mvdesc-32-tfeat": ("mvdesc-32-tfeat",),
     "mvdesc-32-tfeat-step400": ("mvdesc-32-tfeat-step400",),
     "tfeat": ("tfeat",),
     "mvdesc+fpfh": ("mvdesc-32", "fpfh"),

@@ -46,7 +46,6 @@ HPATCHES_METHODS: dict[str, str] = {
     "mvdesc-32-pool": "mvdesc-32-pool",
     "mvdesc-32-pool-step400": "mvdesc-32-pool-step400",
     "mvdesc-32-single": "mvdesc-32-single",
-    "mvdesc-32-tfeat": "mvdesc-32-tfeat",
     "mvdesc-32-tfeat-step400": "mvdesc-32-tfeat-step400",
     "tfeat": "tfeat",
     "fpfh": "",

@@ -361,8 +361,8 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs). `mvdesc-32-pool` (view "
         "pooling) had the shipped model's budget; `mvdesc-32-step400` (the shipped run's snapshot) and "
         "`mvdesc-32-pool-step400` (a 400-step view-pooling run) have the budget of `mvdesc-128` and `mvdesc-32-single`; "
-        "`mvdesc-32-tfeat` is the shipped model's architecture on TFeat's tower, started from TFeat's Liberty weights "
-        "(80 minutes, so less than the shipped model's 100), `mvdesc-32-tfeat-step400` its step-400 copy; "
+        "`mvdesc-32-tfeat-step400` is the shipped model's architecture on TFeat's tower, started from TFeat's Liberty "
+        "weights, after 400 steps of the shipped run's settings; "
         "`mvdesc+fpfh` unites both "
         "descriptors' putative matches before the filter.",
         "",
@@ -482,6 +482,11 @@ PROVENANCE = """## What the defaults were tuned on
   before any figure on frames 600-999 existed and were not changed after. A dry run of the descriptors suite
   with the 400-step snapshot was looked at on frames 600-999; the only change it led to is in the HPatches
   protocol (patch jitter, added because every descriptor scored above 0.99 without it), not in any model.
+  `mvdesc-32-tfeat-step400` (TFeat's tower started from its Liberty weights, the shipped run's settings) was
+  tried because TFeat's own weights had matched the shipped model on these pairs; its run was stopped at
+  step 1000, when its held-out-track accuracy (training frames) had fallen behind the shipped run's at equal
+  steps (0.597 against 0.625), before any of its figures on frames 600-999 existed; only its step-400 copy
+  is reported, as an equal-budget ablation, and the shipped default did not change.
 """
 
 _SECTIONS: dict[str, Callable[[list[dict[str, Any]], Path], list[str]]] = {
