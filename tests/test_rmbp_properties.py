@@ -1,10 +1,10 @@
 """Property tests (hypothesis) of RMBP's beliefs: invariant to a rigid motion of either cloud, to a
 permutation of the matches and to swapping the clouds; in scale-free mode also to a uniform scale.
 
-Permutation and swap run with exact far ranks (`far_exact_below` above N). The default estimates
-the far radius from a subsample chosen by match index (so that a rigid motion cannot change it), so
-a permutation changes which points are sampled and moves beliefs (by up to ~0.3, measured for
-issue 10); `test_default_far_estimate_is_not_permutation_invariant` keeps that limitation visible.
+Each runs with exact far ranks (`far_exact_below` above N) and with the default estimate of the far
+radius, whose subsample is drawn over a canonical order of each cloud's points (by their nearest
+distances), not over the row order: it had been drawn by match index, and a permutation then moved
+beliefs by up to ~0.3 (measured for issue 10).
 """
 
 from __future__ import annotations
@@ -46,9 +46,11 @@ CONFIGS = {
     "absolute": RMBPConfig(rigid_distance=0.03, **EXACT),
     "relative": RMBPConfig(**EXACT),
     "scale-free": RMBPConfig(rigid_tolerance=None, **EXACT),
-    "default far estimate": RMBPConfig(rigid_distance=0.03),
+    "absolute, far estimate": RMBPConfig(rigid_distance=0.03),
+    "relative, far estimate (the default)": RMBPConfig(),
+    "scale-free, far estimate": RMBPConfig(rigid_tolerance=None),
 }
-EXACT_ONLY = sorted(name for name in CONFIGS if name != "default far estimate")
+SCALE_FREE = ["scale-free", "scale-free, far estimate"]
 
 
 @SETTINGS
@@ -65,7 +67,7 @@ def test_beliefs_invariant_to_a_rigid_motion_of_either_cloud(seed, which, side):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), which=st.sampled_from(EXACT_ONLY))
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(sorted(CONFIGS)))
 def test_beliefs_invariant_to_a_permutation_of_the_matches(seed, which):
     p, q = _matches(seed)
     config = CONFIGS[which]
@@ -75,7 +77,7 @@ def test_beliefs_invariant_to_a_permutation_of_the_matches(seed, which):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), which=st.sampled_from(EXACT_ONLY))
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(sorted(CONFIGS)))
 def test_beliefs_invariant_to_swapping_the_clouds(seed, which):
     p, q = _matches(seed)
     config = CONFIGS[which]
@@ -84,21 +86,9 @@ def test_beliefs_invariant_to_swapping_the_clouds(seed, which):
 
 
 @SETTINGS
-@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 100.0))
-def test_scale_free_beliefs_invariant_to_a_uniform_scale(seed, scale):
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 100.0), which=st.sampled_from(SCALE_FREE))
+def test_scale_free_beliefs_invariant_to_a_uniform_scale(seed, scale, which):
     p, q = _matches(seed)
-    config = CONFIGS["scale-free"]
+    config = CONFIGS[which]
     a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(p, q * scale, config=config)
     np.testing.assert_allclose(a.belief, b.belief, atol=1e-6)
-
-
-def test_default_far_estimate_is_not_permutation_invariant():
-    """The known limitation (see the module doc): if this starts failing, the default became
-    permutation-invariant, and the property tests above should cover it."""
-    moved = []
-    for seed in range(5):
-        p, q = _matches(seed)
-        order = np.random.default_rng(seed).permutation(len(p))
-        a, b = rmbp_rs.rmbp(p, q, config=CONFIGS["default far estimate"]), rmbp_rs.rmbp(p[order], q[order], config=CONFIGS["default far estimate"])
-        moved.append(np.abs(a.belief[order] - b.belief).max())
-    assert max(moved) > 1e-6, moved

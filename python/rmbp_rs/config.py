@@ -75,7 +75,11 @@ class RMBPConfig:
             far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it); a
             point with a sampled point among its k-NN lists borrows the estimate of the nearest
             such (r_l is 1-Lipschitz, and that neighbour is far closer than r_l), which saves
-            the query for most points (94% of them up to 5k matches).
+            the query for most points (94% of them up to 5k matches). The subsample is drawn over
+            a canonical order of each cloud's points (by the distances to their two nearest), not
+            the row order: a permutation of the matches, a rigid motion and (scale-free mode) a
+            uniform scale leave the beliefs unchanged (tests/test_rmbp_properties.py); drawn by
+            row index, a permutation of 2,000 matches had moved beliefs by up to 0.29.
         far_exact_below: clouds with at most this many distinct points get the exact r_l.
         algorithm: `"rmbp_rs"` (this library's filter, the fields above) or `"authors"` (the
             authors' program, see `RMBPConfig.authors()`).

@@ -31,6 +31,15 @@
 //!   standard deviation `sqrt((1 - f) / q)` (about `1/sqrt(q)`, 25% for q = 16); sampling without
 //!   replacement only makes it tighter. The test then reads "far ⇔ distance > estimated r_l"
 //!   (strict). The tests check the mean and spread statistically.
+//!
+//!   Which sites are sampled must not depend on the input's row order, or a permutation of the
+//!   matches would move beliefs (by up to 0.29 on 2,000 matches, measured for issue 10), nor on
+//!   coordinates as such, or a rigid motion or (scale-free mode) a uniform scale would. So the
+//!   seeded draw picks *positions in a canonical order* of the sites: by the distance to their
+//!   nearest other site, then to their second nearest, then by index (the index only decides
+//!   exact ties of both distances, as everywhere in ranks). Those distances and their order are
+//!   unchanged by a permutation, a rigid motion and a uniform scale (up to rounding, which can
+//!   only swap sites whose distances agree to about 1e-15).
 
 use crate::Point3;
 use rayon::prelude::*;
@@ -829,7 +838,8 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
         let (r2, tie) = tree.map_nearest_unsorted(l + 1, |_, keys| unkey(keys.iter().copied().max().unwrap_or(0))).into_iter().unzip();
         return FarThresholds { r2, tie, exact: true, radius_only: false };
     }
-    let (in_sample, sample_pos) = far_sample(tree.positions, l, q, seed);
+    let canonical = canonical_order(tree, knn);
+    let (in_sample, sample_pos) = far_sample(tree.positions, &canonical, l, q, seed);
     let sample_tree = SiteTree::new(&sample_pos);
     // Each sampled site's own estimate first (when neighbours will borrow it).
     let sampled_r2: Vec<f64> = match knn {
@@ -869,14 +879,47 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
     FarThresholds { r2, tie: vec![u32::MAX; s], exact: false, radius_only: true }
 }
 
-/// The seeded subsample of [`far_thresholds`]: `in_sample[a]` (position of site `a` in the sample,
-/// or `u32::MAX`) and the sampled positions.
-fn far_sample(positions: &[Point3], l: usize, q: usize, seed: u64) -> (Vec<u32>, Vec<Point3>) {
+/// The sites in the canonical order of the module doc: by (squared distance to the nearest
+/// other site, to the second nearest, index), from the k-NN lists when they hold two entries
+/// (the graph's case), else from a query (the same two distances).
+fn canonical_order(tree: &SiteTree<'_>, knn: Option<&KnnLists>) -> Vec<u32> {
+    let positions = tree.positions;
     let s = positions.len();
-    // Seeded sample without replacement: partial Fisher-Yates over site indices.
+    let mut keys: Vec<(u64, u64, u32)> = match knn {
+        Some(lists) if lists.stride >= 2 => (0..s)
+            .into_par_iter()
+            .with_min_len(4096)
+            .map(|a| {
+                let row = lists.of(a as u32);
+                let d = |r: usize| dist2(&positions[a], &positions[row[r] as usize]).to_bits();
+                (d(0), d(1), a as u32)
+            })
+            .collect(),
+        _ => (0..s)
+            .into_par_iter()
+            .with_min_len(256)
+            .map_init(Vec::new, |buf, a| {
+                tree.nearest_keys(&positions[a], a as u32, 2, buf);
+                let d = |r: usize| buf.get(r).map_or(0, |&k| unkey(k).0.to_bits());
+                (d(0), d(1), a as u32)
+            })
+            .collect(),
+    };
+    // (The bits of a non-negative f64 order like its value.)
+    keys.par_sort_unstable();
+    keys.into_iter().map(|k| k.2).collect()
+}
+
+/// The seeded subsample of [`far_thresholds`]: `in_sample[a]` (position of site `a` in the sample,
+/// or `u32::MAX`) and the sampled positions. The draw picks positions in `canonical` (every site
+/// once), so the sampled set does not depend on how the sites are numbered.
+fn far_sample(positions: &[Point3], canonical: &[u32], l: usize, q: usize, seed: u64) -> (Vec<u32>, Vec<Point3>) {
+    let s = positions.len();
+    debug_assert_eq!(canonical.len(), s);
+    // Seeded sample without replacement: partial Fisher-Yates over the canonical order.
     let f = q as f64 / (l + 1) as f64;
     let m = ((f * s as f64).round() as usize).clamp(q + 1, s);
-    let mut idx: Vec<u32> = (0..s as u32).collect();
+    let mut idx: Vec<u32> = canonical.to_vec();
     let mut state = seed ^ (s as u64).wrapping_mul(0x2545_F491_4F6C_DD1D);
     for i in 0..m {
         let j = i + (splitmix64(&mut state) % (s - i) as u64) as usize;
@@ -1081,6 +1124,33 @@ mod tests {
                         assert_eq!(far.is_far(a as u32, b, d2), rank > l, "trial {trial} l {l} a {a} b {b}");
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn sampled_far_thresholds_do_not_depend_on_how_sites_are_numbered() {
+        // The same cloud with its sites renumbered gets the same estimate at every site, with
+        // and without k-NN lists to borrow from (sampled set, borrowing and queries alike).
+        let mut rng = Rng::new(11);
+        let pts: Vec<Point3> = (0..3000).map(|_| [rng.uniform(), rng.uniform(), 0.3 * rng.uniform()]).collect();
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        let renumbered: Vec<Point3> = order.iter().map(|&i| pts[i]).collect();
+        let method = FarMethod::Sampled { q: 16, exact_below: 0, seed: 3 };
+        for k in [0usize, 5, 16] {
+            let (a, b) = (SiteTree::new(&pts), SiteTree::new(&renumbered));
+            let (ka, kb) = (knn_lists(&a, k), knn_lists(&b, k));
+            let (fa, fb) = if k == 0 {
+                (far_thresholds(&a, 100, method), far_thresholds(&b, 100, method))
+            } else {
+                (far_thresholds_near(&a, 100, method, Some(&ka)), far_thresholds_near(&b, 100, method, Some(&kb)))
+            };
+            assert!(!fa.exact);
+            for (new, &old) in order.iter().enumerate() {
+                assert_eq!(fa.r2[old], fb.r2[new], "k {k}: site {old} (now {new})");
             }
         }
     }

@@ -54,7 +54,8 @@ pub struct RmbpConfig {
     /// subsample of fraction `far_sample_rank / (l + 1)` as the distance to the
     /// `far_sample_rank`-th nearest sampled point (relative rank error about
     /// `1 / sqrt(far_sample_rank)`); see [`crate::neighbors`]. Default 16 (exact whenever
-    /// `l + 1 <= far_sample_rank`).
+    /// `l + 1 <= far_sample_rank`). The subsample is drawn over a canonical order of each cloud's
+    /// points (by their nearest distances), so the beliefs do not depend on the row order.
     pub far_sample_rank: usize,
     /// Clouds with at most this many distinct points get the exact `r_l`. Default 0 (always
     /// estimated; on the stress protocol exact r_l changed IP/IR by no more than seed noise).
