@@ -116,7 +116,9 @@ def plan(
         for stage in _pick(methods, sizes, suite):
             requires = None if stage in ("putative_matches", "rmbp-filter-cli") else "open3d"
             for size in sizes[stage]:
-                repeats = 5 if size <= 5000 else (3 if size <= 50000 else 1)
+                # Under 0.1 s a call at 5k: 21 interleaved pairs cost 2 s, and this machine's speed
+                # scatters (the 5k ratio read 2.13 to 2.50 within an hour at 5 pairs).
+                repeats = 21 if size <= 5000 else (5 if size <= 50000 else 1)
                 if stage == "rmbp-filter-cli":
                     # Under a second a pair, and a start-up's timing scatters more than a call's.
                     repeats = 7
