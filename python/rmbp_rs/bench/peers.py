@@ -123,11 +123,14 @@ def _ours(
     rival_support_ratio: float | None = None,
     min_thickness_factor: float | None | str = "default",
     max_free_space: float | None | str = "default",
+    far_estimate: bool = False,
 ) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
 
         filter_config = FilterConfig(method=filter_method)  # type: ignore[arg-type]
+        if far_estimate:
+            filter_config = dataclasses.replace(filter_config, rmbp=RMBPConfig())
         if rigid_factor != "default":
             filter_config = dataclasses.replace(filter_config, rigid_distance_factor=rigid_factor)
         # Only the verdict fields a row names; the others keep SolveConfig's defaults.
@@ -249,6 +252,9 @@ REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | 
     "ours-no-verdict": (_ours(min_margin=None, min_thickness_factor=None, max_free_space=None), None),
     "ours-relative": (_ours(rigid_factor=None), None),
     "ours-absolute": (_ours(rigid_factor=1.5), None),
+    # RMBP's far radii estimated from its seeded subsample (the engine's default), not exact as
+    # the pipeline's default has them.
+    "ours-far-estimate": (_ours(far_estimate=True), None),
     "ours-mutual": (_ours(filter_method="mutual"), None),
     "ours-none": (_ours(filter_method="none"), None),
     "ours-fgr": (_ours(solver="fgr"), "open3d"),

@@ -469,6 +469,16 @@ PROVENANCE = """## What the defaults were tuned on
   structured sets had lost the pose from 1/32 (RMBP kept no true match there) while `engine-ransac` found it; on
   the demo pair's sets it changed nothing (5 seeds, within 0.01). So the structured `rmbp` rows are not held out
   from it.
+- The engine's far-radius subsample is drawn over a canonical order of each cloud's points (by their nearest
+  distances) instead of the row order, so that a permutation of the matches leaves the beliefs unchanged (a
+  property the issue asked for, not a tuning). On the demo pair's stress sets (3 seeds, 1/16 ... 1/512) IP and IR
+  moved within seed noise. In this harness the new draw turned the 3DMatch-split pair `750->650` into a pose
+  0.3 m off reported converged (17/18; 4/9 at 10-30%); with three other seeds of the draw both splits came out
+  18/18 and 5/9, as the old draw had. So the pipeline (`FilterConfig.rmbp`) now asks for exact far radii up to
+  20,000 points (every default match set), which leaves no draw to depend on: prompted by that pair, checked on
+  the generated rooms before the harness ran it (79 of 90 registered against 78 with the estimate, 78 right of
+  81 converged either way). The `ours` rows are therefore not held out from this choice; `ours-far-estimate`
+  is the estimate beside them.
 - `RMBPConfig.authors()` keeps matches that repeat a point as nodes: read from the authors' published stress file
   at 1/4 (zlthinker/RMBP `test/3D-3D`), on which their program keeps 149 (this preset now 149, 89 before). Their
   files are not in this harness's data (`benches/authors_files.py` runs them).

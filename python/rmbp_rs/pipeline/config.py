@@ -150,6 +150,11 @@ class MatchConfig:
             raise _fail("MatchConfig", "ratio", "a number in (0, 1] or None", self.ratio)
 
 
+#: `FilterConfig.rmbp.far_exact_below` by default: exact far radii for every match set of the
+#: default keypoints (see `FilterConfig.rmbp`).
+PIPELINE_FAR_EXACT_BELOW = 20_000
+
+
 @dataclass(frozen=True)
 class FilterConfig:
     """Which putative matches go on to the solver.
@@ -158,7 +163,16 @@ class FilterConfig:
         method: `"rmbp"`: robust matching by belief propagation (Zhou et al. 2018, section 4);
             `"mutual"`: keep every (mutual) putative match; `"none"`: keep every match of
             one-directional nearest neighbours (with `MatchConfig.mutual=None`), the plain baseline.
-        rmbp: configuration of RMBP.
+        rmbp: configuration of RMBP. The engine's defaults, except exact far radii for clouds of
+            up to `PIPELINE_FAR_EXACT_BELOW` (20,000) points, which covers every match set of the
+            default keypoints (at most 5,000): the engine estimates them from a seeded subsample,
+            and with two equally good draws (different seeds) the registration of a real pair
+            came out right with one and 0.3 m off, reported converged, with the other (the
+            harness's `750->650`: 3 of 4 seeds right; `benches/RESULTS.md`). Exact radii leave no
+            draw for a result to depend on. On the 90 generated-room pairs of
+            `benches/tune_verdict.py` (the tuning data) exact radii registered 79 (78 with the
+            estimate), 78 right of 81 converged either way; the cost is a few milliseconds per
+            pair at these sizes.
         prior: RMBP's unary term per match. `"uniform"`: 0.5 for all (as in the paper's
             experiments, so the graph alone decides); `"descriptor"`: from the rank of the
             match's descriptor distance, see `descriptor_prior`.
@@ -186,7 +200,7 @@ class FilterConfig:
     """
 
     method: Literal["rmbp", "mutual", "none"] = "rmbp"
-    rmbp: RMBPConfig = RMBPConfig()
+    rmbp: RMBPConfig = RMBPConfig(far_exact_below=PIPELINE_FAR_EXACT_BELOW)
     prior: Literal["uniform", "descriptor"] = "uniform"
     sampling_weights: bool = False
     rigid_distance_factor: float | None = None
