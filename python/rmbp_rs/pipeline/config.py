@@ -171,8 +171,9 @@ class FilterConfig:
             harness's `750->650`: 3 of 4 seeds right; `benches/RESULTS.md`). Exact radii leave no
             draw for a result to depend on. On the 90 generated-room pairs of
             `benches/tune_verdict.py` (the tuning data) exact radii registered 79 (78 with the
-            estimate), 78 right of 81 converged either way; the cost is a few milliseconds per
-            pair at these sizes.
+            estimate), 78 right of 81 converged either way. The cost: RMBP takes about 2x as
+            long (700 matches, the harness's median: 20 against 9 ms; 5,000: 0.24 against 0.14 s,
+            measured while a test run shared the machine), a small part of a registration.
         prior: RMBP's unary term per match. `"uniform"`: 0.5 for all (as in the paper's
             experiments, so the graph alone decides); `"descriptor"`: from the rank of the
             match's descriptor distance, see `descriptor_prior`.
