@@ -737,10 +737,7 @@ pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
             }
         });
     }
-    let mut position = vec![0u32; s];
-    for (t, &id) in tree.ids.iter().enumerate() {
-        position[id as usize] = t as u32;
-    }
+    let position = tree.position_of_ids();
     let mut neighbors = vec![0u32; s * m];
     if m > 0 {
         neighbors.par_chunks_mut(m).enumerate().with_min_len(256).for_each(|(a, row)| {
