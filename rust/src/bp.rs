@@ -23,6 +23,7 @@
 //! above f32 resolution); all arithmetic is `f64`.
 
 use crate::graph::MatchGraph;
+use crate::prefetch::prefetch;
 use rayon::prelude::*;
 
 /// Options of [`belief_propagation`].
@@ -72,6 +73,8 @@ pub fn sigmoid(x: f64) -> f64 {
 
 /// Nodes per parallel work item.
 const CHUNK: usize = 512;
+/// How many edge slots ahead a sweep asks for its scattered reads (see the sweep).
+const PREFETCH_AHEAD: usize = 16;
 
 /// Runs loopy BP; `unary[i]` is node i's unary log-odds (see [`unary_log_odds`]).
 pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -> BpOutput {
@@ -115,11 +118,21 @@ pub fn belief_propagation(graph: &MatchGraph, unary: &[f64], opts: &BpOptions) -
             .map(|(c, (out, fout))| {
                 let first = c * CHUNK;
                 let base = graph.offsets[first] as usize;
+                let end = base + out.len();
                 let mut delta = 0f64;
                 for (di, f) in fout.iter_mut().enumerate() {
                     let i = first + di;
                     let (mut product, mut logs) = (1f64, 0f64);
                     for e in graph.slots(i) {
+                        // A slot's reads (the reverse message, the neighbour's decay) are
+                        // scattered: at 500k matches they were cache misses, 180 ns per slot in
+                        // the first round. Asked for PREFETCH_AHEAD slots early, the misses
+                        // overlap (that round's BP: 0.24-0.35 s, 0.08-0.12 s with it).
+                        let ahead = e + PREFETCH_AHEAD;
+                        if ahead < end {
+                            prefetch(&msg_r[graph.reverse[ahead] as usize]);
+                            prefetch(&decay_r[graph.neighbors[ahead] as usize]);
+                        }
                         let j = graph.neighbors[e] as usize;
                         let back = 1.0 + msg_r[graph.reverse[e] as usize] as f64;
                         let cf = if graph.compatible[e] { c_plus } else { c_minus };

@@ -54,6 +54,7 @@
 //! around a node plus their reverse lists), i.e. O(k) without repeated points.
 
 use crate::neighbors::{dist2, neighborhoods, FarMethod, FarThresholds, KnnLists, Sites};
+use crate::prefetch::prefetch;
 use crate::Point3;
 use rayon::prelude::*;
 
@@ -173,51 +174,31 @@ impl MatchGraph {
     }
 }
 
-/// CSR from sorted per-node rows (symmetric).
-fn from_rows(rows: &[Vec<(u32, bool)>], far_exact: bool) -> MatchGraph {
-    let n = rows.len();
-    let mut offsets = Vec::with_capacity(n + 1);
-    offsets.push(0u32);
-    let mut total = 0usize;
-    for r in rows {
-        total += r.len();
-        offsets.push(u32::try_from(total).expect("more than 2^32 directed edges"));
-    }
-    let mut neighbors = Vec::with_capacity(total);
-    let mut compatible = Vec::with_capacity(total);
-    for r in rows {
-        for &(j, c) in r {
-            neighbors.push(j);
-            compatible.push(c);
-        }
-    }
-    finish(offsets, neighbors, compatible, far_exact)
-}
-
 /// Reverse slots and counts.
 fn finish(offsets: Vec<u32>, neighbors: Vec<u32>, compatible: Vec<bool>, far_exact: bool) -> MatchGraph {
     let n = offsets.len() - 1;
     let mut reverse = vec![0u32; neighbors.len()];
-    // Per node i: for each slot (i, j), find i in j's (sorted) row.
-    let rev_rows: Vec<(usize, Vec<u32>)> = (0..n)
-        .into_par_iter()
-        .with_min_len(1024)
-        .map(|i| {
-            let row = offsets[i] as usize..offsets[i + 1] as usize;
-            let v = row
-                .map(|e| {
-                    let j = neighbors[e] as usize;
-                    let jr = &neighbors[offsets[j] as usize..offsets[j + 1] as usize];
-                    let pos = jr.binary_search(&(i as u32)).expect("graph rows must be symmetric");
-                    offsets[j] + pos as u32
-                })
-                .collect();
-            (offsets[i] as usize, v)
-        })
-        .collect();
-    for (start, v) in rev_rows {
-        reverse[start..start + v.len()].copy_from_slice(&v);
+    // Per node i: for each slot (i, j), find i in j's (sorted) row. A chunk of consecutive nodes
+    // owns consecutive slots, so each fills its own part of `reverse` (no vector per node).
+    let mut parts: Vec<(usize, &mut [u32])> = Vec::with_capacity(n.div_ceil(NODE_CHUNK));
+    let mut rest: &mut [u32] = &mut reverse;
+    for a in (0..n).step_by(NODE_CHUNK) {
+        let b = (a + NODE_CHUNK).min(n);
+        let (head, tail) = rest.split_at_mut((offsets[b] - offsets[a]) as usize);
+        parts.push((a, head));
+        rest = tail;
     }
+    parts.into_par_iter().for_each(|(a, out)| {
+        let base = offsets[a] as usize;
+        for i in a..(a + NODE_CHUNK).min(n) {
+            for e in offsets[i] as usize..offsets[i + 1] as usize {
+                let j = neighbors[e] as usize;
+                let jr = &neighbors[offsets[j] as usize..offsets[j + 1] as usize];
+                let pos = jr.binary_search(&(i as u32)).expect("graph rows must be symmetric");
+                out[e - base] = offsets[j] + pos as u32;
+            }
+        }
+    });
     let num_compatible = compatible.iter().filter(|&&c| c).count() / 2;
     let num_incompatible = (neighbors.len() / 2) - num_compatible;
     let max_degree = (0..n).map(|i| (offsets[i + 1] - offsets[i]) as usize).max().unwrap_or(0);
@@ -344,6 +325,9 @@ fn relation(
     }
 }
 
+/// Nodes per work item where the graph is built node by node.
+const NODE_CHUNK: usize = 256;
+
 /// Empty slot of [`merge_tags`]'s table (no candidate has all bits set: j < 2^32).
 const EMPTY: u64 = u64::MAX;
 /// Slots of [`merge_tags`]'s table (a power of two).
@@ -432,9 +416,10 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     // order, nearly every candidate was a cache miss). Each node's selection depends on nothing
     // but the node, so the order changes no result.
     let order: Vec<u32> = s.knn.order.iter().flat_map(|&a| ss.members_of(a).iter().copied()).collect();
-    let in_order: Vec<Vec<u64>> = order
-        .par_iter()
-        .with_min_len(256)
+    // Each chunk of `order` returns its nodes' selection lengths and the selections end to end
+    // (a vector per node was 500k allocations and frees per round at 500k matches).
+    let in_order: Vec<(Vec<u32>, Vec<u64>)> = order
+        .par_chunks(NODE_CHUNK)
         .map_init(
             || Scratch {
                 cand: Vec::new(),
@@ -445,84 +430,128 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
                 inc: Vec::new(),
                 inc_sited: Vec::new(),
             },
-            |scr, &i| {
-                let i = i as usize;
-                scr.cand.clear();
-                s.candidates(i, S_IJ, S_JI, &mut scr.cand);
-                t.candidates(i, T_IJ, T_JI, &mut scr.cand);
-                merge_tags(&mut scr.cand, &mut scr.table, &mut scr.used, &mut scr.merged);
-                scr.comp.clear();
-                scr.inc.clear();
-                scr.inc_sited.clear();
-                for &entry in &scr.merged {
-                    let (j, tags) = ((entry >> 4) as u32, entry & 15);
-                    if j as usize == i {
-                        continue;
+            |scr, chunk| {
+                let mut lengths = Vec::with_capacity(chunk.len());
+                let mut data = Vec::new();
+                for &i in chunk {
+                    let i = i as usize;
+                    scr.cand.clear();
+                    s.candidates(i, S_IJ, S_JI, &mut scr.cand);
+                    t.candidates(i, T_IJ, T_JI, &mut scr.cand);
+                    merge_tags(&mut scr.cand, &mut scr.table, &mut scr.used, &mut scr.merged);
+                    // The target-side candidates' records are scattered over memory (an outlier's
+                    // target neighbours are anywhere in input order): all of them are asked for
+                    // before the first is read, so that their cache misses overlap (at 500k matches
+                    // this pass took 1.27 s, 0.74 s with it).
+                    for &entry in &scr.merged {
+                        prefetch(&records[(entry >> 4) as usize]);
                     }
-                    match relation(&s, &t, &records, params, repeated, i, j as usize, tags) {
-                        Some((true, key, _)) => scr.comp.push((key, j)),
-                        Some((false, key, site)) => scr.inc_sited.push((site, key, j)),
-                        None => {}
-                    }
-                }
-                let by_key = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
-                let keep = |v: &mut Vec<(f64, u32)>, cap: usize| {
-                    if v.len() > cap {
-                        if cap > 0 {
-                            v.select_nth_unstable_by(cap - 1, by_key);
+                    scr.comp.clear();
+                    scr.inc.clear();
+                    scr.inc_sited.clear();
+                    for &entry in &scr.merged {
+                        let (j, tags) = ((entry >> 4) as u32, entry & 15);
+                        if j as usize == i {
+                            continue;
                         }
-                        v.truncate(cap);
+                        match relation(&s, &t, &records, params, repeated, i, j as usize, tags) {
+                            Some((true, key, _)) => scr.comp.push((key, j)),
+                            Some((false, key, site)) => scr.inc_sited.push((site, key, j)),
+                            None => {}
+                        }
                     }
-                };
-                // At most MAX_INCOMPATIBLE_PER_SITE per site (nearest, then lowest index); with
-                // one match per site (no repeated points) the cap cannot bind.
-                if repeated {
-                    scr.inc_sited.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
-                }
-                let mut run = 0;
-                for (c, &(site, key, j)) in scr.inc_sited.iter().enumerate() {
-                    run = if repeated && c > 0 && scr.inc_sited[c - 1].0 == site { run + 1 } else { 0 };
-                    if run < MAX_INCOMPATIBLE_PER_SITE {
-                        scr.inc.push((key, j));
+                    let by_key = |a: &(f64, u32), b: &(f64, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+                    let keep = |v: &mut Vec<(f64, u32)>, cap: usize| {
+                        if v.len() > cap {
+                            if cap > 0 {
+                                v.select_nth_unstable_by(cap - 1, by_key);
+                            }
+                            v.truncate(cap);
+                        }
+                    };
+                    // At most MAX_INCOMPATIBLE_PER_SITE per site (nearest, then lowest index); with
+                    // one match per site (no repeated points) the cap cannot bind.
+                    if repeated {
+                        scr.inc_sited.sort_unstable_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)).then(a.2.cmp(&b.2)));
                     }
+                    let mut run = 0;
+                    for (c, &(site, key, j)) in scr.inc_sited.iter().enumerate() {
+                        run = if repeated && c > 0 && scr.inc_sited[c - 1].0 == site { run + 1 } else { 0 };
+                        if run < MAX_INCOMPATIBLE_PER_SITE {
+                            scr.inc.push((key, j));
+                        }
+                    }
+                    keep(&mut scr.comp, params.max_compatible);
+                    keep(&mut scr.inc, params.max_incompatible);
+                    let start = data.len();
+                    data.extend(scr.comp.iter().map(|&(_, j)| ((j as u64) << 1) | 1));
+                    data.extend(scr.inc.iter().map(|&(_, j)| (j as u64) << 1));
+                    data[start..].sort_unstable();
+                    lengths.push((data.len() - start) as u32);
                 }
-                keep(&mut scr.comp, params.max_compatible);
-                keep(&mut scr.inc, params.max_incompatible);
-                let mut sel: Vec<u64> = scr
-                    .comp
-                    .iter()
-                    .map(|&(_, j)| ((j as u64) << 1) | 1)
-                    .chain(scr.inc.iter().map(|&(_, j)| (j as u64) << 1))
-                    .collect();
-                sel.sort_unstable();
-                sel
+                (lengths, data)
             },
         )
         .collect();
-    let mut selections: Vec<Vec<u64>> = vec![Vec::new(); n];
-    for (&i, sel) in order.iter().zip(in_order) {
-        selections[i as usize] = sel;
+    // The selections in match order (CSR).
+    let mut sel_offsets = vec![0u32; n + 1];
+    for (chunk, (lengths, _)) in order.chunks(NODE_CHUNK).zip(&in_order) {
+        for (&i, &len) in chunk.iter().zip(lengths) {
+            sel_offsets[i as usize + 1] = len;
+        }
     }
+    for i in 0..n {
+        sel_offsets[i + 1] += sel_offsets[i];
+    }
+    let mut selected = vec![0u64; sel_offsets[n] as usize];
+    for (chunk, (lengths, data)) in order.chunks(NODE_CHUNK).zip(&in_order) {
+        let mut from = 0usize;
+        for (&i, &len) in chunk.iter().zip(lengths) {
+            let (to, len) = (sel_offsets[i as usize] as usize, len as usize);
+            selected[to..to + len].copy_from_slice(&data[from..from + len]);
+            from += len;
+        }
+    }
+    drop(in_order);
+    let selection = |i: usize| &selected[sel_offsets[i] as usize..sel_offsets[i + 1] as usize];
 
     let t_pass1 = t0.elapsed();
-    // Pass 2: keep an edge when both endpoints selected it.
-    let rows: Vec<Vec<(u32, bool)>> = (0..n)
+    // Pass 2: keep an edge when both endpoints selected it. Chunks of consecutive nodes return
+    // their rows end to end, so the CSR is their concatenation.
+    let parts: Vec<(Vec<u32>, Vec<u32>, Vec<bool>)> = (0..n.div_ceil(NODE_CHUNK))
         .into_par_iter()
-        .with_min_len(256)
-        .map(|i| {
-            selections[i]
-                .iter()
-                .filter(|&&code| {
+        .map(|c| {
+            let nodes = c * NODE_CHUNK..((c + 1) * NODE_CHUNK).min(n);
+            let (mut lengths, mut neighbors, mut compatible) = (Vec::with_capacity(nodes.len()), Vec::new(), Vec::new());
+            for i in nodes {
+                let before = neighbors.len();
+                for &code in selection(i) {
                     let j = (code >> 1) as usize;
                     let back = ((i as u64) << 1) | (code & 1);
-                    selections[j].binary_search(&back).is_ok()
-                })
-                .map(|&code| ((code >> 1) as u32, code & 1 == 1))
-                .collect()
+                    if selection(j).binary_search(&back).is_ok() {
+                        neighbors.push(j as u32);
+                        compatible.push(code & 1 == 1);
+                    }
+                }
+                lengths.push((neighbors.len() - before) as u32);
+            }
+            (lengths, neighbors, compatible)
         })
         .collect();
-    drop(selections);
-    let g = from_rows(&rows, far_exact);
+    drop(selected);
+    let total: usize = parts.iter().map(|p| p.1.len()).sum();
+    u32::try_from(total).expect("more than 2^32 directed edges");
+    let mut offsets = Vec::with_capacity(n + 1);
+    offsets.push(0u32);
+    let (mut neighbors, mut compatible) = (Vec::with_capacity(total), Vec::with_capacity(total));
+    for (lengths, nb, cp) in parts {
+        for len in lengths {
+            offsets.push(offsets[offsets.len() - 1] + len);
+        }
+        neighbors.extend_from_slice(&nb);
+        compatible.extend_from_slice(&cp);
+    }
+    let g = finish(offsets, neighbors, compatible, far_exact);
     if prof {
         let t_all = t0.elapsed();
         eprintln!(

@@ -23,6 +23,7 @@ pub mod graph;
 pub mod match_file;
 pub mod matching;
 pub mod neighbors;
+mod prefetch;
 mod profile;
 pub mod ransac;
 pub mod rmbp;
