@@ -479,6 +479,12 @@ PROVENANCE = """## What the defaults were tuned on
   the generated rooms before the harness ran it (79 of 90 registered against 78 with the estimate, 78 right of
   81 converged either way). The `ours` rows are therefore not held out from this choice; `ours-far-estimate`
   is the estimate beside them.
+- Rows from two engine builds: the `outliers`, `descriptors` and `hpatches` rows were measured with the engine
+  of before its large-size speed work of 2026-12-17 15:00 (prefetched scattered reads, flat graph buffers), the
+  `registration`, `correspondences` and `speed` rows with it. That change gives the same beliefs bit for bit
+  (checked on the speed suite's stress sets at 5k-500k and the authors' five files); in the rerun every
+  `registration` and `correspondences` row but the FGR ones (Open3D's FGR does not repeat exactly) matched the
+  earlier run in every field but the times.
 - `RMBPConfig.authors()` keeps matches that repeat a point as nodes: read from the authors' published stress file
   at 1/4 (zlthinker/RMBP `test/3D-3D`), on which their program keeps 149 (this preset now 149, 89 before). Their
   files are not in this harness's data (`benches/authors_files.py` runs them).
