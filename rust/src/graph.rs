@@ -493,27 +493,27 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
             },
         )
         .collect();
-    // The selections in match order (CSR).
-    let mut sel_offsets = vec![0u32; n + 1];
+    // The selections in match order (CSR; usize offsets: up to caps x N entries).
+    let mut sel_offsets = vec![0usize; n + 1];
     for (chunk, (lengths, _)) in order.chunks(NODE_CHUNK).zip(&in_order) {
         for (&i, &len) in chunk.iter().zip(lengths) {
-            sel_offsets[i as usize + 1] = len;
+            sel_offsets[i as usize + 1] = len as usize;
         }
     }
     for i in 0..n {
         sel_offsets[i + 1] += sel_offsets[i];
     }
-    let mut selected = vec![0u64; sel_offsets[n] as usize];
+    let mut selected = vec![0u64; sel_offsets[n]];
     for (chunk, (lengths, data)) in order.chunks(NODE_CHUNK).zip(&in_order) {
         let mut from = 0usize;
         for (&i, &len) in chunk.iter().zip(lengths) {
-            let (to, len) = (sel_offsets[i as usize] as usize, len as usize);
+            let (to, len) = (sel_offsets[i as usize], len as usize);
             selected[to..to + len].copy_from_slice(&data[from..from + len]);
             from += len;
         }
     }
     drop(in_order);
-    let selection = |i: usize| &selected[sel_offsets[i] as usize..sel_offsets[i + 1] as usize];
+    let selection = |i: usize| &selected[sel_offsets[i]..sel_offsets[i + 1]];
 
     let t_pass1 = t0.elapsed();
     // Pass 2: keep an edge when both endpoints selected it. Chunks of consecutive nodes return
@@ -540,7 +540,7 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
         .collect();
     drop(selected);
     let total: usize = parts.iter().map(|p| p.1.len()).sum();
-    u32::try_from(total).expect("more than 2^32 directed edges");
+    assert!(u32::try_from(total).is_ok(), "more than 2^32 directed edges");
     let mut offsets = Vec::with_capacity(n + 1);
     offsets.push(0u32);
     let (mut neighbors, mut compatible) = (Vec::with_capacity(total), Vec::with_capacity(total));
