@@ -10,7 +10,8 @@ Their N is true : outliers, so their "1/4" is 150 of 750 (the harness's 1/5). Th
 
 Prints, per file, the kept count, inlier precision and recall of `RMBPConfig.authors()` (the
 preset whose figures the authors' program gives: 97% recall at 1/4, 93% at 1/16, 91% at 1/64),
-the scale-free default (`rigid_tolerance=None`), the relative default and the default with units
+scale-free mode (`RMBPConfig.scale_free()`: ranks and the similarity consensus), ranks only
+(`rigid_tolerance=None`, the paper's evidence and nothing else), the relative default and the default with units
 (`rigid_distance` 1.5 cm, `consensus_distance` 2 cm: the most two matches with residuals under
 1 cm can disagree by). True = the first 150 rows; the script checks that those, and only those,
 lie within 1 cm of their partner.
@@ -32,7 +33,8 @@ TRUE_ROWS = 150
 
 CONFIGS = {
     "authors": RMBPConfig.authors(),
-    "scale-free": RMBPConfig(rigid_tolerance=None),
+    "scale-free": RMBPConfig.scale_free(),
+    "ranks only": RMBPConfig(rigid_tolerance=None),
     "relative": RMBPConfig(),
     "units (1.5 cm, consensus 2 cm)": RMBPConfig(rigid_distance=0.015, consensus_distance=0.02),
 }

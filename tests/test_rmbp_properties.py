@@ -92,3 +92,37 @@ def test_scale_free_beliefs_invariant_to_a_uniform_scale(seed, scale, which):
     config = CONFIGS[which]
     a, b = rmbp_rs.rmbp(p, q, config=config), rmbp_rs.rmbp(p, q * scale, config=config)
     np.testing.assert_allclose(a.belief, b.belief, atol=1e-6)
+
+
+# Scale-free mode's kept set (`RMBPConfig.scale_free()`: ranks, then the similarity consensus step)
+# shares every invariance of the beliefs: the step's hypotheses are drawn over an order of the kept
+# matches that a rigid motion, a uniform scale, swapping the clouds and a permutation all leave
+# alone, and its residuals are symmetric in the clouds. The sets (40% true, so RMBP keeps enough
+# for the step to decide) are compared exactly; rounding could only flip a match lying on the
+# tolerance itself.
+SCALE_FREE_MODES = {"scale-free": RMBPConfig.scale_free(), "scale-free, exact far ranks": RMBPConfig(rigid_tolerance=None, similarity_consensus=True, **EXACT)}
+
+
+def _kept(p, q, config):
+    return np.asarray(rmbp_rs.rmbp(p, q, config=config).inliers, dtype=bool)
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), scale=st.floats(0.01, 100.0), which=st.sampled_from(sorted(SCALE_FREE_MODES)), side=st.sampled_from(["source", "target"]))
+def test_scale_free_kept_set_invariant_to_motion_and_scale_of_either_cloud(seed, scale, which, side):
+    p, q = _matches(seed, inlier_ratio=0.4)
+    config = SCALE_FREE_MODES[which]
+    T = _motion(seed)
+    moved = (transform_points(T, p) * scale, q) if side == "source" else (p, transform_points(T, q) * scale)
+    np.testing.assert_array_equal(_kept(p, q, config), _kept(*moved, config))
+
+
+@SETTINGS
+@given(seed=st.integers(0, 10_000), which=st.sampled_from(sorted(SCALE_FREE_MODES)))
+def test_scale_free_kept_set_invariant_to_permutation_and_swap(seed, which):
+    p, q = _matches(seed, inlier_ratio=0.4)
+    config = SCALE_FREE_MODES[which]
+    kept = _kept(p, q, config)
+    order = np.random.default_rng(seed).permutation(len(p))
+    np.testing.assert_array_equal(kept[order], _kept(p[order], q[order], config))
+    np.testing.assert_array_equal(kept, _kept(q, p, config))

@@ -46,3 +46,17 @@ def test_stress_generator_is_what_it_claims(demo_pair):
     assert (residual[matches.is_inlier] <= 0.02).all()
     # Uniform outliers: almost none agree with the truth by chance.
     assert (residual[~matches.is_inlier] <= 0.05).mean() < 0.01
+
+
+@pytest.mark.parametrize("scale", [1.0, 2.5])
+@pytest.mark.parametrize("denominator", [4, 64, 256])
+def test_scale_free_mode_keeps_the_true_matches_at_any_scale(demo_pair, denominator, scale):
+    """Scale-free mode (ranks, then the similarity consensus) on the stress protocol, one cloud
+    scaled: the issue's example, where scaling one cloud by 2.5 took the relative test's kept true
+    matches from 114 to 0. Tuning data of the step (see rust/src/similarity.rs)."""
+    src, ref, T_ref_src = demo_pair
+    matches = stress_matches(src, ref, T_ref_src, inlier_ratio=1 / denominator, seed=0)
+    result = rmbp_rs.rmbp(matches.points_source, matches.points_target * scale, config=rmbp_rs.RMBPConfig.scale_free())
+    quality = match_quality(result.inliers, matches.is_inlier)
+    assert quality.inlier_precision >= 0.98, quality
+    assert quality.inlier_recall >= 0.97, quality

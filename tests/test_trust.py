@@ -3,6 +3,7 @@ best pose of another basin and its planarity test, and the CLI's outputs (names,
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import stat
@@ -169,10 +170,30 @@ def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):
     assert summary["num_kept"] == int(expected.inliers.sum())
     assert main(["filter", str(path), "-o", str(tmp_path / "b.txt"), "--scale-free", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None
+    assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None and summary["similarity_consensus"]
+    expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig.scale_free())
+    assert summary["num_kept"] == int(expected.inliers.sum())
+    assert main(["filter", str(path), "-o", str(tmp_path / "c.txt"), "--ranks-only", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None and not summary["similarity_consensus"]
+    expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig(rigid_tolerance=None))
+    assert summary["num_kept"] == int(expected.inliers.sum())
     assert main(["filter", str(path), "--rigid-tolerance", "-1"]) == 2
     assert "rigid_distance" in capsys.readouterr().err
     assert main(["filter", str(path), "--rigid-tolerance", "0.1", "--scale-free"]) == 2
+    assert main(["filter", str(path), "--consensus", "0.1", "--scale-free"]) == 2
+    assert "--consensus" in capsys.readouterr().err
+    assert main(["filter", str(path), "--ranks-only", "--scale-free"]) == 2
+    assert "--ranks-only" in capsys.readouterr().err
+
+
+def test_similarity_consensus_is_checked():
+    with pytest.raises(InvalidInputError, match="consensus_distance.*similarity_consensus"):
+        RMBPConfig(similarity_consensus=True, consensus_distance=0.1)
+    with pytest.raises(InvalidInputError, match="similarity_consensus"):
+        RMBPConfig(similarity_consensus=1)
+    with pytest.raises(InvalidInputError, match="similarity_consensus"):
+        dataclasses.replace(RMBPConfig.authors(), similarity_consensus=True)
 
 
 def test_register_cli_sets_and_checks_the_verdict_tests(tmp_path, demo_pair, capsys):
@@ -310,8 +331,6 @@ def test_free_space_settings_are_checked(field, value):
 
 
 def test_free_space_test_with_unreadable_frames_names_the_side(tmp_path):
-    import dataclasses
-
     from rmbp_rs.pipeline import register
 
     source, target, _ = _kitchen_fragments()

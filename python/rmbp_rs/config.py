@@ -70,6 +70,15 @@ class RMBPConfig:
             much as the kept ones) and counts support over all.
             RMBP ranks; rigid geometry with a metric tolerance decides. `inliers` is then that
             consensus set (beliefs unchanged). `None` (default): RMBP's threshold decides.
+        similarity_consensus: beyond the paper, the consensus step without a unit (so scale-free
+            mode can have one): least median of squares finds the similarity (rotation,
+            translation, scale) that RMBP's kept matches agree on, its median residual gives the
+            noise scale, and the kept matches become every match within 2.19 times that (the
+            99% / 50% quantiles of 3-D Gaussian residual norms) of it. RMBP's kept set stands when
+            fewer than 8 are kept or the tolerance would exceed 15% of the kept points' spread
+            (they do not agree on a pose). Invariant, as the beliefs, to a rigid motion or a
+            uniform scale of either cloud, to swapping them and to a permutation of the matches.
+            Not with `consensus_distance`. Default `False`; `RMBPConfig.scale_free()` turns it on.
         far_sample_rank: the far test's r_l (distance to the l-th nearest point) is estimated
             from a seeded subsample of fraction far_sample_rank / (l + 1), as the distance to the
             far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it); a
@@ -102,6 +111,7 @@ class RMBPConfig:
     rigid_tolerance: float | None = 0.2
     rigid_distance: float | None = None
     consensus_distance: float | None = None
+    similarity_consensus: bool = False
     far_sample_rank: int = 16
     far_exact_below: int = 0
     algorithm: str = "rmbp_rs"
@@ -116,6 +126,15 @@ class RMBPConfig:
         published 1/4 stress file. Only `k`, `l`, the caps, `max_iterations` and `belief_threshold` apply to it."""
         return cls(k=None, l=None, max_compatible=10, max_incompatible=50, max_iterations=20, belief_threshold=0.45,
                    cascade=False, refine_rounds=0, rigid_tolerance=None, algorithm="authors")
+
+    @classmethod
+    def scale_free(cls) -> "RMBPConfig":
+        """Scale-free mode: no unit anywhere, so clouds of any (and different) scales, as SfM/MVS
+        reconstructions (the paper's section 5.3.2). The graph on ranks only (no rigidity test, the
+        paper's evidence) and the similarity consensus step (`similarity_consensus`), which
+        measures its tolerance in the data's own noise. `RMBPConfig(rigid_tolerance=None)` is the
+        same filter without the consensus step: ranks only."""
+        return cls(rigid_tolerance=None, rigid_distance=None, similarity_consensus=True)
 
     def _engine_options(self) -> dict[str, object]:
         """Every field by name: what the engine's `rmbp` and `filter_match_file` read (the
@@ -143,6 +162,13 @@ class RMBPConfig:
         _check_float(owner, "rigid_tolerance", self.rigid_tolerance, low=0.0, low_open=True, optional=True)
         _check_float(owner, "rigid_distance", self.rigid_distance, low=0.0, low_open=True, optional=True)
         _check_float(owner, "consensus_distance", self.consensus_distance, low=0.0, low_open=True, optional=True)
+        _check_bool(owner, "similarity_consensus", self.similarity_consensus)
+        if self.similarity_consensus and self.consensus_distance is not None:
+            raise InvalidInputError(
+                f"RMBPConfig.consensus_distance: expected None when similarity_consensus is on (one consensus step at a time), got {self.consensus_distance!r}"
+            )
+        if self.algorithm == "authors" and self.similarity_consensus:
+            raise InvalidInputError("RMBPConfig.similarity_consensus: expected False with algorithm='authors' (the authors' algorithm has no consensus step), got True")
         _check_int(owner, "far_sample_rank", self.far_sample_rank, 1)
         _check_int(owner, "far_exact_below", self.far_exact_below, 0)
         if self.k is not None and self.l is not None and self.l < self.k:

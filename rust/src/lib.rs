@@ -10,6 +10,7 @@
 //! * [`rmbp`]: the filter that ties graph and belief propagation together;
 //! * [`authors`]: the authors' published RMBP, step by step, for users who need that method;
 //! * [`ransac`]: a rigid transform from the kept matches (3-point RANSAC + Kabsch refit);
+//! * [`similarity`]: the scale-free consensus step (a similarity by least median of squares);
 //! * [`match_file`]: the authors' match-file format, read and written.
 //!
 //! No module here depends on PyO3; the one binding file is `python.rs`, built only with the
@@ -28,6 +29,7 @@ mod profile;
 pub mod ransac;
 pub mod rmbp;
 pub mod rng;
+pub mod similarity;
 
 #[cfg(feature = "python")]
 mod python;

@@ -170,6 +170,7 @@ struct RmbpOptions {
     rigid_tolerance: Option<f64>,
     rigid_distance: Option<f64>,
     consensus_distance: Option<f64>,
+    similarity_consensus: bool,
     far_sample_rank: usize,
     far_exact_below: usize,
 }
@@ -209,6 +210,7 @@ impl Filter {
                 rigid_tolerance: o.rigid_tolerance,
                 rigid_distance: o.rigid_distance,
                 consensus_distance: o.consensus_distance,
+                similarity_consensus: o.similarity_consensus,
                 far_sample_rank: o.far_sample_rank,
                 far_exact_below: o.far_exact_below,
             })),
@@ -281,6 +283,7 @@ fn py_default_rmbp_options(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::Py
     options.set_item("rigid_tolerance", c.rigid_tolerance)?;
     options.set_item("rigid_distance", c.rigid_distance)?;
     options.set_item("consensus_distance", c.consensus_distance)?;
+    options.set_item("similarity_consensus", c.similarity_consensus)?;
     options.set_item("far_sample_rank", c.far_sample_rank)?;
     options.set_item("far_exact_below", c.far_exact_below)?;
     Ok(options)

@@ -421,7 +421,7 @@ fn edge_lengths_agree(ps: &[Point3; 3], qs: &[Point3; 3], ratio2: f64) -> bool {
 }
 
 /// Collinear, coincident or sliver triangle: `|ab x ac|` = longest edge x height onto it.
-fn is_degenerate(p: &[Point3; 3]) -> bool {
+pub(crate) fn is_degenerate(p: &[Point3; 3]) -> bool {
     let a = Vector3::from(p[0]);
     let ab = Vector3::from(p[1]) - a;
     let ac = Vector3::from(p[2]) - a;

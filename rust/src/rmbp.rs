@@ -13,6 +13,7 @@ use crate::graph::{build_graph, GraphParams};
 use crate::neighbors::FarMethod;
 use crate::profile::profiling;
 use crate::ransac::{ransac, RansacConfig};
+use crate::similarity::similarity_consensus;
 use crate::{EngineError, Point3};
 
 /// Options of [`rmbp`]. `None` fields are derived from the number of matches N of the round
@@ -95,6 +96,14 @@ pub struct RmbpConfig {
     /// with a metric tolerance decides. `inliers` is then that consensus set and no longer
     /// `belief >= belief_threshold`; beliefs are unchanged. Default `None`.
     pub consensus_distance: Option<f64>,
+    /// Scale-free consensus step, beyond the paper (see [`crate::similarity`]): with `true`, the
+    /// kept set becomes the matches within the noise-derived tolerance of the similarity
+    /// (rotation, translation, scale) that least median of squares finds among RMBP's kept
+    /// matches; it needs no unit, so scale-free mode can use it. RMBP's kept set stands when
+    /// fewer than [`crate::similarity::MIN_KEPT`] are kept or they do not agree on a pose (the
+    /// tolerance would exceed [`crate::similarity::MAX_TOLERANCE_TO_SPREAD`] of their spread).
+    /// Not with `consensus_distance`. Default `false`.
+    pub similarity_consensus: bool,
 }
 
 impl Default for RmbpConfig {
@@ -119,6 +128,7 @@ impl Default for RmbpConfig {
             rigid_tolerance: Some(0.2),
             rigid_distance: None,
             consensus_distance: None,
+            similarity_consensus: false,
         }
     }
 }
@@ -250,6 +260,11 @@ pub fn rmbp(
             let (num_compatible, num_incompatible) = first.unwrap_or((0, 0));
             if let Some(distance) = config.consensus_distance {
                 inliers = consensus(points_source, points_target, &inliers, distance)?;
+            }
+            if config.similarity_consensus {
+                if let Some(explained) = similarity_consensus(points_source, points_target, &inliers) {
+                    inliers = explained;
+                }
             }
             return Ok(RmbpResult {
                 belief,
@@ -471,6 +486,13 @@ fn validate(
         if n < 3 {
             return Err(out_of_range("consensus_distance", d, "None below 3 matches (a rigid pose needs 3)"));
         }
+    }
+    if config.similarity_consensus && config.consensus_distance.is_some() {
+        return Err(out_of_range(
+            "consensus_distance",
+            config.consensus_distance.unwrap_or_default(),
+            "None when similarity_consensus is on (one consensus step at a time)",
+        ));
     }
     if let Some(eps) = config.rigid_distance {
         if !eps.is_finite() || eps <= 0.0 {

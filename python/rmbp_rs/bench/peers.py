@@ -414,13 +414,15 @@ CORRESPONDENCE_METHODS: dict[str, tuple[Callable[..., Filtered], str | None]] = 
     # inlier distance (the pipeline's 1.5 voxels for 0.1 m at 5 cm voxels) and the consensus step
     # at the inlier distance every solver here uses. `rmbp-no-consensus` drops the consensus
     # step, `rmbp-relative` is the engine's unit-less default (relative tolerance 0.2),
-    # `rmbp-scale-free` ranks only.
+    # `rmbp-scale-free` scale-free mode (`RMBPConfig.scale_free()`: ranks, then the similarity
+    # consensus step, no unit), `rmbp-ranks-only` ranks alone (the paper's evidence).
     "rmbp": (_filter_then_ransac(_rmbp_select(RMBPConfig(), rigid_fraction=0.75, consensus=True)), None),
     "rmbp-no-consensus": (_filter_then_ransac(_rmbp_select(RMBPConfig(), rigid_fraction=0.75)), None),
     "rmbp-relative": (_filter_then_ransac(_rmbp_select(RMBPConfig())), None),
     "rmbp-paper": (_filter_then_ransac(_rmbp_select(paper_rmbp_config())), None),
     "rmbp-authors": (_filter_then_ransac(_rmbp_select(RMBPConfig.authors())), None),
-    "rmbp-scale-free": (_filter_then_ransac(_rmbp_select(RMBPConfig(rigid_tolerance=None))), None),
+    "rmbp-scale-free": (_filter_then_ransac(_rmbp_select(RMBPConfig.scale_free())), None),
+    "rmbp-ranks-only": (_filter_then_ransac(_rmbp_select(RMBPConfig(rigid_tolerance=None))), None),
     "mutual": (_filter_then_ransac(_keep_all), None),
     "ratio": (_filter_then_ransac(_ratio_only), None),
     "engine-ransac": (_solver_keeps(_engine_ransac), None),

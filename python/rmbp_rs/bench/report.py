@@ -484,7 +484,15 @@ PROVENANCE = """## What the defaults were tuned on
   `registration`, `correspondences` and `speed` rows with it. That change gives the same beliefs bit for bit
   (checked on the speed suite's stress sets at 5k-500k and the authors' five files); in the rerun every
   `registration` and `correspondences` row but the FGR ones (Open3D's FGR does not repeat exactly) matched the
-  earlier run in every field but the times.
+  earlier run in every field but the times. The `rmbp-scale-free` and `rmbp-ranks-only` rows of the `outliers`
+  and `correspondences` suites are a third build's (2026-12-17 17:10), which added the similarity consensus step;
+  it changes nothing for a config without `similarity_consensus`.
+- Scale-free mode (`rmbp-scale-free`, `RMBPConfig.scale_free()`: ranks only, then the similarity consensus step;
+  `rmbp-ranks-only` is the same filter without that step): the step's tolerance is the 99% / 50% quantile ratio
+  of 3-D Gaussian residual norms times its median residual (from theory, not tuned); its one tuned constant,
+  giving up when that tolerance exceeds 15% of the kept points' spread, was set on the demo pair's stress sets
+  (uniform and cloud outliers, 1/4 ... 1/512, seeds 0-2, with and without 2 cm of noise) before the step ran on
+  this harness or on the authors' files.
 - `RMBPConfig.authors()` keeps matches that repeat a point as nodes: read from the authors' published stress file
   at 1/4 (zlthinker/RMBP `test/3D-3D`), on which their program keeps 149 (this preset now 149, 89 before). Their
   files are not in this harness's data (`benches/authors_files.py` runs them).

@@ -71,7 +71,7 @@ NEAREST_RESIDUAL = 0.01
 # The inlier distance every method gets on "nearest" sets, fixed by construction, not tuned: the
 # distances between two true matches' points differ by at most the sum of their residuals.
 NEAREST_DISTANCE = 2 * NEAREST_RESIDUAL
-OUTLIER_METHODS = ("rmbp", "rmbp-no-consensus", "rmbp-relative", "rmbp-scale-free", "rmbp-paper", "rmbp-authors", "sc2pcr", "engine-ransac")
+OUTLIER_METHODS = ("rmbp", "rmbp-no-consensus", "rmbp-relative", "rmbp-scale-free", "rmbp-ranks-only", "rmbp-paper", "rmbp-authors", "sc2pcr", "engine-ransac")
 
 
 def empty_row(task: dict[str, Any]) -> dict[str, Any]:

@@ -47,7 +47,13 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
         metavar="DIST",
         help="keep the matches within DIST of the rigid pose RANSAC finds from RMBP's kept matches (RMBPConfig.consensus_distance)",
     )
-    filt.add_argument("--scale-free", action="store_true", help="no rigidity test at all: ranks only, as the paper (any scale)")
+    filt.add_argument(
+        "--scale-free",
+        action="store_true",
+        help="no unit anywhere (clouds of any scale; RMBPConfig.scale_free()): the graph on ranks only, as the paper, "
+        "then the similarity consensus step, whose tolerance comes from the kept matches' own residuals",
+    )
+    filt.add_argument("--ranks-only", action="store_true", help="ranks only, no rigidity test and no consensus step: the paper's filter (any scale)")
     filt.add_argument(
         "--preset",
         choices=("rmbp_rs", "authors"),
@@ -86,6 +92,7 @@ def _filter(args: argparse.Namespace) -> int:
         "rigid_tolerance": options["rigid_tolerance"],
         "rigid_distance": options["rigid_distance"],
         "consensus_distance": options["consensus_distance"],
+        "similarity_consensus": options["similarity_consensus"],
         "seconds": seconds,
     }
     if args.json:
@@ -104,8 +111,8 @@ def _options(args: argparse.Namespace) -> dict[str, object]:
     """The engine options the flags ask for: `RMBPConfig()`'s (or `RMBPConfig.authors()`'s) with
     the flags' values, each checked as that field is (the messages name the field)."""
     if args.preset == "authors":
-        if args.rigid_tolerance is not None or args.scale_free:
-            raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free")
+        if args.rigid_tolerance is not None or args.scale_free or args.ranks_only:
+            raise InvalidInputError("--preset: the authors' algorithm has no rigidity test; drop --rigid-tolerance / --scale-free / --ranks-only")
         if args.consensus is not None:
             raise InvalidInputError("--consensus: the authors' algorithm has no consensus step")
         # Only this preset needs the config class (and the dataclasses import that comes with it).
@@ -115,16 +122,21 @@ def _options(args: argparse.Namespace) -> dict[str, object]:
     else:
         # The engine's own defaults, which are RMBPConfig()'s (a test compares them key by key).
         options = _core.default_rmbp_options()
-    if args.scale_free and args.rigid_tolerance is not None:
-        raise InvalidInputError("--scale-free: contradicts --rigid-tolerance (scale-free means no rigidity test)")
+    for flag, given in (("--scale-free", args.scale_free), ("--ranks-only", args.ranks_only)):
+        if given and args.rigid_tolerance is not None:
+            raise InvalidInputError(f"{flag}: contradicts --rigid-tolerance ({flag} means no rigidity test)")
+        if given and args.consensus is not None:
+            raise InvalidInputError(f"{flag}: contradicts --consensus (a distance in the file's unit; {flag} has no unit)")
+    if args.scale_free and args.ranks_only:
+        raise InvalidInputError("--ranks-only: contradicts --scale-free (which adds the similarity consensus step); give one")
     if args.belief_threshold is not None:
         check_float("RMBPConfig", "belief_threshold", args.belief_threshold, low=0.0, high=1.0)
         options["belief_threshold"] = args.belief_threshold
     if args.rigid_tolerance is not None:
         check_float("RMBPConfig", "rigid_distance", args.rigid_tolerance, low=0.0, low_open=True)
         options["rigid_distance"] = args.rigid_tolerance
-    if args.scale_free:
-        options.update(rigid_tolerance=None, rigid_distance=None)
+    if args.scale_free or args.ranks_only:
+        options.update(rigid_tolerance=None, rigid_distance=None, similarity_consensus=args.scale_free)
     if args.consensus is not None:
         check_float("RMBPConfig", "consensus_distance", args.consensus, low=0.0, low_open=True)
         options["consensus_distance"] = args.consensus

@@ -94,7 +94,8 @@ def filter_matches(
     if voxel_size is not None and rmbp_config.algorithm == "rmbp_rs":
         if config.rigid_distance_factor is not None and rmbp_config.rigid_distance is None:
             rmbp_config = replace(rmbp_config, rigid_distance=config.rigid_distance_factor * voxel_size)
-        if config.consensus_factor is not None and rmbp_config.consensus_distance is None and count >= 3:
+        # A config with the scale-free consensus step has its consensus already (one at a time).
+        if config.consensus_factor is not None and rmbp_config.consensus_distance is None and not rmbp_config.similarity_consensus and count >= 3:
             rmbp_config = replace(rmbp_config, consensus_distance=config.consensus_factor * voxel_size)
     outcome = rmbp(points_source, points_target, None if config.prior == "uniform" else prior, config=rmbp_config)
     return FilterResult(kept=outcome.inliers, prior=prior, belief=outcome.belief, iterations=outcome.iterations)
