@@ -194,3 +194,91 @@ def test_filter_command_checks_its_values_by_field(match_file, capsys):
         assert f"RMBPConfig.{field}" in capsys.readouterr().err
     assert main(["filter", str(path), "--preset", "authors", "--belief-threshold", "-1"]) == 2
     assert "RMBPConfig.belief_threshold" in capsys.readouterr().err
+
+
+# `rmbp filter` reads plain command lines without argparse (`fast_arguments`); it must read them as
+# argparse does, and leave everything else to argparse.
+FAST_COMMAND_LINES = [
+    ["m.txt"],
+    ["m.txt", "-o", "out.txt"],
+    ["-o", "-", "m.txt"],
+    ["m.txt", "--output=o.txt", "--json"],
+    ["m.txt", "--belief-threshold", "0.6", "--belief-threshold=0.7"],
+    ["--rigid-tolerance", "0.1", "m.txt", "--consensus", "2e-2"],
+    ["m.txt", "--scale-free"],
+    ["m.txt", "--ranks-only", "--preset", "authors"],
+    ["m.txt", "--preset=rmbp_rs", "--json", "--json"],
+    ["m.txt", "--belief-threshold", "nan"],
+    ["a=b.txt"],
+    ["-"],
+    ["m.txt", "--output="],
+]
+ARGPARSE_COMMAND_LINES = [
+    [],
+    ["m.txt", "x.txt"],
+    ["-h"],
+    ["m.txt", "--help"],
+    ["m.txt", "--bel", "0.6"],
+    ["m.txt", "--rigid-tolerance", "-1"],
+    ["m.txt", "--belief-threshold", "abc"],
+    ["m.txt", "--preset", "other"],
+    ["m.txt", "-o"],
+    ["m.txt", "--json=1"],
+    ["--", "m.txt"],
+    ["m.txt", "-oout.txt"],
+    ["m.txt", "-o=out.txt"],
+    ["m.txt", "--unknown"],
+    ["m.txt", "-o", "--json"],
+]
+
+
+def _argparse_filter_arguments(argv):
+    from rmbp_rs.cli._parser import parser
+
+    namespace = vars(parser("filter").parse_args(["filter", *argv]))
+    return {key: value for key, value in namespace.items() if key != "handler"}
+
+
+@pytest.mark.parametrize("argv", FAST_COMMAND_LINES, ids=" ".join)
+def test_filter_fast_arguments_read_as_argparse(argv):
+    from rmbp_rs.cli.filter import fast_arguments
+
+    fast = vars(fast_arguments(argv))
+    assert fast.pop("handler") is not None
+    expected = _argparse_filter_arguments(argv)
+    # NaN != NaN: compare its text.
+    assert {k: repr(v) for k, v in fast.items()} == {k: repr(v) for k, v in expected.items()}
+
+
+@pytest.mark.parametrize("argv", ARGPARSE_COMMAND_LINES, ids=lambda argv: " ".join(argv) or "(none)")
+def test_filter_fast_arguments_leave_the_rest_to_argparse(argv):
+    from rmbp_rs.cli.filter import fast_arguments
+
+    assert fast_arguments(argv) is None
+
+
+def test_filter_fast_arguments_know_every_option_of_the_parser():
+    from rmbp_rs.cli import filter as command
+    from rmbp_rs.cli._parser import parser
+
+    subparsers = next(a for a in parser("filter")._actions if a.dest == "command")
+    actions = [a for a in subparsers.choices["filter"]._actions if a.option_strings and a.dest != "help"]
+    assert {s for a in actions for s in a.option_strings} == set(command._VALUED) | set(command._FLAGS)
+    assert {a.dest: a.default for a in actions} == command._DEFAULTS
+    for action in actions:
+        for option in action.option_strings:
+            if option in command._FLAGS:
+                assert action.nargs == 0 and command._FLAGS[option] == action.dest
+            else:
+                assert command._VALUED[option][0] == action.dest and (action.type or str) is command._VALUED[option][1]
+
+
+def test_filter_command_line_does_not_import_argparse(match_file, tmp_path):
+    path, _ = match_file
+    code = (
+        "import sys; from rmbp_rs.cli import main; "
+        f"status = main(['filter', {str(path)!r}, '-o', {str(tmp_path / 'o.txt')!r}, '--scale-free']); "
+        "assert 'argparse' not in sys.modules and 're' not in sys.modules, sorted(sys.modules); sys.exit(status)"
+    )
+    completed = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr

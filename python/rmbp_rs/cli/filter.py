@@ -6,12 +6,14 @@ program does, so their users can switch with no conversion.
 
 The command never imports NumPy: the engine parses the file, filters and formats the kept
 matches in one call (`_core.filter_match_file`), so start-up and file I/O stay small beside the
-filter itself (benchmark `rmbp-filter-cli` of the harness's speed suite).
+filter itself (benchmark `rmbp-filter-cli` of the harness's speed suite). Nor, on a plain command
+line, argparse: `fast_arguments` reads the options below exactly as argparse would, and hands
+anything else (help, abbreviations, a bad value, a missing argument) to argparse, which then
+answers as usual.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
@@ -21,9 +23,73 @@ from rmbp_rs._core import InvalidInputError
 from rmbp_rs._files import write_atomically
 
 if TYPE_CHECKING:
+    import argparse
     from typing import Any
 
-__all__ = ["add_filter_command"]
+__all__ = ["add_filter_command", "fast_arguments"]
+
+# The command's options, for `fast_arguments` (a test checks them against the argparse parser's):
+# option string -> (destination, conversion) for options with a value, -> destination for flags.
+_VALUED: dict[str, tuple[str, Any]] = {
+    "-o": ("output", str),
+    "--output": ("output", str),
+    "--belief-threshold": ("belief_threshold", float),
+    "--rigid-tolerance": ("rigid_tolerance", float),
+    "--consensus": ("consensus", float),
+    "--preset": ("preset", str),
+}
+_FLAGS = {"--scale-free": "scale_free", "--ranks-only": "ranks_only", "--json": "json"}
+_PRESETS = ("rmbp_rs", "authors")
+_DEFAULTS: dict[str, Any] = {
+    "output": None,
+    "belief_threshold": None,
+    "rigid_tolerance": None,
+    "consensus": None,
+    "preset": "rmbp_rs",
+    "scale_free": False,
+    "ranks_only": False,
+    "json": False,
+}
+
+
+class _Arguments:
+    """What argparse's `Namespace` would hold for `rmbp filter ...` (attributes only)."""
+
+    def __init__(self, **values: Any) -> None:
+        self.__dict__.update(values)
+
+
+def fast_arguments(argv: list[str]) -> Any | None:
+    """The parsed arguments of `rmbp filter ARGV...` when the command line is plain (one match
+    file; the options above, each whole, a value as the next word or after `=`, the last of a
+    repeated option winning, as argparse), else `None`, and the caller asks argparse. A word
+    that argparse might read otherwise (one starting with '-' where a value or the file is
+    expected, `--`, an abbreviation, help) or a value it would refuse is never guessed at."""
+    values = dict(_DEFAULTS)
+    positional: list[str] = []
+    words = iter(argv)
+    for word in words:
+        if word in _FLAGS:
+            values[_FLAGS[word]] = True
+            continue
+        option, has_value, value = word.partition("=")
+        if option in _VALUED and (has_value or word == option) and option.startswith("--" if has_value else "-"):
+            if not has_value:
+                value = next(words, None)
+                if value is None or (value.startswith("-") and value != "-"):
+                    return None
+            destination, convert = _VALUED[option]
+            try:
+                values[destination] = convert(value)
+            except ValueError:
+                return None
+            continue
+        if word.startswith("-") and word != "-":
+            return None
+        positional.append(word)
+    if len(positional) != 1 or values["preset"] not in _PRESETS:
+        return None
+    return _Arguments(command="filter", handler=_filter, match_file=positional[0], **values)
 
 
 def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
@@ -56,7 +122,7 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
     filt.add_argument("--ranks-only", action="store_true", help="ranks only, no rigidity test and no consensus step: the paper's filter (any scale)")
     filt.add_argument(
         "--preset",
-        choices=("rmbp_rs", "authors"),
+        choices=_PRESETS,
         default="rmbp_rs",
         help="'authors': the authors' published algorithm (RMBPConfig.authors(): one round, threshold 0.45, 20 sweeps)",
     )
