@@ -358,3 +358,18 @@ def test_a_rival_through_the_free_space_is_no_rival():
     assert result.parameters["runner_up_free_space_violation"] > SolveConfig().max_free_space
     blind = register(source, target, config=RegistrationConfig(solve=SolveConfig(max_free_space=None)))
     assert not blind.converged and "does not single out one pose" in blind.reason
+
+
+def test_pipeline_filter_keeps_the_unit_free_consensus_of_a_scale_free_config():
+    # The pipeline adds its metric consensus step (consensus_factor x voxel) only to a config
+    # without one; RMBPConfig.scale_free() has the unit-free step, and the two cannot be combined.
+    from rmbp_rs.pipeline import FilterConfig, filter_matches
+
+    p, q, is_true = _noisy(1 / 8, seed=3)
+    rows = np.arange(len(p))
+    matches = rmbp_rs.PutativeMatches(pairs=np.stack([rows, rows], axis=1), distances=np.zeros(len(p), dtype=np.float32))
+    config = FilterConfig(rmbp=RMBPConfig.scale_free(), consensus_factor=1.5)
+    kept = filter_matches(p, q, matches, config, voxel_size=0.05).kept
+    expected = rmbp_rs.rmbp(p, q, config=RMBPConfig.scale_free()).inliers
+    np.testing.assert_array_equal(kept, expected)
+    assert match_quality(kept, is_true).inlier_recall > 0.9

@@ -190,7 +190,8 @@ class FilterConfig:
             `tests/test_pipeline.py` it kept 7 decoy matches (2 with the relative test), so the
             solve never proposed the true pose (benches/RESULTS.md).
         consensus_factor: RMBP's consensus step (`RMBPConfig.consensus_distance`) at this many
-            voxel sizes, unless `rmbp` sets one itself: the kept set becomes the matches within it
+            voxel sizes, unless `rmbp` sets one itself or has the unit-free one
+            (`similarity_consensus`, as `RMBPConfig.scale_free()`): the kept set becomes the matches within it
             of the rigid pose best supported by samples drawn from RMBP's kept matches. `None`:
             RMBP's threshold decides (default). At 1.5 voxels the filter's inlier recall on the
             same stress generator rose to 1.00 at every ratio 1/4-1/512 (IP >= 0.95 down to
