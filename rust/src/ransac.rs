@@ -459,6 +459,16 @@ where
     for (p, q, w) in pairs {
         h += (Vector3::from(p) - mean_p) * ((Vector3::from(q) - mean_q) * w).transpose();
     }
+    let rotation = rotation_from_covariance(h)?;
+    let translation = mean_q - rotation * mean_p;
+    Some((rotation, translation))
+}
+
+/// The rotation R maximising `trace(R H)` for the cross-covariance `H = sum (p - mean_p)(q -
+/// mean_q)^T`: with `H = U S V^T`, `R = V diag(1, 1, d) U^T`, d flipping the axis of the
+/// smallest singular value when `V U^T` is a reflection (Umeyama 1991). `None` when the SVD
+/// does not converge.
+pub(crate) fn rotation_from_covariance(h: Matrix3<f64>) -> Option<Matrix3<f64>> {
     let svd = nalgebra::SVD::try_new_unordered(h, true, true, f64::EPSILON, 200)?;
     let u = svd.u?;
     let mut v = svd.v_t?.transpose();
@@ -467,9 +477,7 @@ where
         let smallest = svd.singular_values.imin();
         v.column_mut(smallest).neg_mut();
     }
-    let rotation = v * u.transpose();
-    let translation = mean_q - rotation * mean_p;
-    Some((rotation, translation))
+    Some(v * u.transpose())
 }
 
 fn residual2(rotation: &Matrix3<f64>, translation: &Vector3<f64>, p: &Point3, q: &Point3) -> f64 {

@@ -16,7 +16,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use crate::ransac::is_degenerate;
+use crate::ransac::{is_degenerate, rotation_from_covariance};
 use crate::{rng, Point3};
 
 /// 3-match hypotheses drawn (fixed seed). With half the kept matches true one draw in 8 is all
@@ -100,14 +100,7 @@ where
     if !(spread_p > 0.0 && spread_q > 0.0) {
         return None;
     }
-    let svd = nalgebra::SVD::try_new_unordered(h, true, true, f64::EPSILON, 200)?;
-    let u = svd.u?;
-    let mut v = svd.v_t?.transpose();
-    if (v * u.transpose()).determinant() < 0.0 {
-        let smallest = svd.singular_values.imin();
-        v.column_mut(smallest).neg_mut();
-    }
-    let rotation = v * u.transpose();
+    let rotation = rotation_from_covariance(h)?;
     let scale = (spread_q / spread_p).sqrt();
     let translation = mean_q - rotation * mean_p * scale;
     let fit = Similarity { scale, rotation, translation };
