@@ -55,7 +55,9 @@ class RMBPResult:
 
     Attributes:
         belief: (M,) float64, inlier marginal of each match.
-        inliers: (M,) bool, the kept matches (`belief >= belief_threshold`).
+        inliers: (M,) bool, the kept matches (`belief >= belief_threshold`; with a consensus
+            step, `RMBPConfig.consensus_distance` or `similarity_consensus`, the set that step
+            found instead).
         iterations: message-passing sweeps of the last round.
         converged: whether the last round met the tolerance before `max_iterations`.
         num_compatible: compatible edges of the first graph.

@@ -138,7 +138,8 @@ impl Default for RmbpConfig {
 pub struct RmbpResult {
     /// Inlier marginal b_i(1) per match, in [0, 1].
     pub belief: Vec<f64>,
-    /// `belief >= belief_threshold` (and, with the cascade, survived every round).
+    /// `belief >= belief_threshold` (and, with the cascade, survived every round); with a
+    /// consensus step (`consensus_distance` or `similarity_consensus`), the set that step found.
     pub inliers: Vec<bool>,
     /// Message-passing sweeps of the (last) round.
     pub iterations: usize,

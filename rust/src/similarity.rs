@@ -137,7 +137,9 @@ fn median(values: &mut [f64]) -> f64 {
 /// exceeds [`MAX_TOLERANCE_TO_SPREAD`] of the kept points' spread.
 ///
 /// The tolerance is `CHI3_99 / CHI3_MEDIAN x (1 + 5 / (K - 3)) x` the best median residual (the
-/// noise scale of the true matches, with Rousseeuw's small-sample factor); the set is every match
+/// noise scale of the true matches; K the scored matches, and the factor a small-sample
+/// correction in the manner of Rousseeuw's `1 + 5 / (n - p)`, with p = 3, the matches a
+/// hypothesis fits exactly); the set is every match
 /// of the whole input within it of the similarity, refitted by least squares on that set until it
 /// stops changing (at most [`REFITS`] times), the tolerance held.
 pub fn similarity_consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool]) -> Option<Vec<bool>> {
