@@ -60,3 +60,16 @@ def test_scale_free_mode_keeps_the_true_matches_at_any_scale(demo_pair, denomina
     quality = match_quality(result.inliers, matches.is_inlier)
     assert quality.inlier_precision >= 0.98, quality
     assert quality.inlier_recall >= 0.97, quality
+    # The similarity it found: the truth, scaled (the true matches' residuals reach 2 cm).
+    assert result.scale == pytest.approx(scale, rel=0.01)
+    T = result.similarity.copy()
+    T[:3] /= result.scale  # rotation and translation, back in the source's unit
+    rotation_deg, translation = pose_errors(T, T_ref_src)
+    assert rotation_deg < 1.0 and translation < 0.02, (rotation_deg, translation)
+
+
+def test_similarity_is_none_without_the_scale_free_step(demo_pair):
+    src, ref, T_ref_src = demo_pair
+    matches = stress_matches(src, ref, T_ref_src, inlier_ratio=1 / 16, seed=0)
+    result = rmbp_rs.rmbp(matches.points_source, matches.points_target)
+    assert result.similarity is None and result.scale is None

@@ -173,6 +173,7 @@ def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):
     assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None and summary["similarity_consensus"]
     expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig.scale_free())
     assert summary["num_kept"] == int(expected.inliers.sum())
+    np.testing.assert_array_equal(np.array(summary["similarity"]), expected.similarity)
     assert main(["filter", str(path), "-o", str(tmp_path / "c.txt"), "--ranks-only", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["rigid_distance"] is None and summary["rigid_tolerance"] is None and not summary["similarity_consensus"]

@@ -63,6 +63,10 @@ class RMBPResult:
         num_compatible: compatible edges of the first graph.
         num_incompatible: incompatible edges of the first graph.
         lambda_: the λ used in the last round.
+        similarity: (4, 4) float64 `T_target_source` of the similarity the scale-free consensus
+            step found (`RMBPConfig.similarity_consensus`, as in `RMBPConfig.scale_free()`), with
+            `scale x rotation` in its upper-left block (`scale` gives the scale); `None` when that
+            step did not run or gave up.
     """
 
     belief: NDArray[np.float64] = field(repr=False)
@@ -72,6 +76,14 @@ class RMBPResult:
     num_compatible: int
     num_incompatible: int
     lambda_: float
+    similarity: NDArray[np.float64] | None = field(default=None, repr=False)
+
+    @property
+    def scale(self) -> float | None:
+        """The similarity's scale (target unit per source unit), or `None` without one."""
+        if self.similarity is None:
+            return None
+        return float(np.cbrt(np.linalg.det(self.similarity[:3, :3])))
 
     @property
     def num_inliers(self) -> int:
@@ -182,8 +194,8 @@ def rmbp(
     if config.l is not None and config.l >= count:
         raise InvalidInputError(f"RMBPConfig.l: expected l < number of matches {count}, got {config.l}")
     prior_array = None if prior is None else as_float_vector("prior", prior, length=count, low=0.0, high=1.0)
-    outcome = _core.rmbp(source, target, prior_array, config._engine_options())
-    return RMBPResult(*outcome)
+    *outcome, similarity = _core.rmbp(source, target, prior_array, config._engine_options())
+    return RMBPResult(*outcome, similarity=None if similarity is None else np.array(similarity, dtype=np.float64))
 
 
 def ransac(

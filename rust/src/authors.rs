@@ -248,6 +248,7 @@ pub fn authors_rmbp(
         num_compatible: graph.num_compatible,
         num_incompatible: graph.num_incompatible,
         lambda,
+        similarity: None,
     })
 }
 

@@ -230,7 +230,8 @@ impl Filter {
 
 /// RMBP on matches `points_source[i] <-> points_target[i]` (this library's filter or the
 /// authors', as `options["algorithm"]` says). Returns
-/// `(belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda)`.
+/// `(belief, inliers, iterations, converged, num_compatible, num_incompatible, lambda,
+/// similarity)`, the last a 4x4 nested list or `None` (see `RmbpResult::similarity`).
 #[pyfunction]
 #[pyo3(name = "rmbp", signature = (points_source, points_target, prior, options))]
 fn py_rmbp<'py>(
@@ -253,6 +254,7 @@ fn py_rmbp<'py>(
         result.num_compatible,
         result.num_incompatible,
         result.lambda,
+        result.similarity,
     ))
 }
 
@@ -290,12 +292,12 @@ fn py_default_rmbp_options(py: Python<'_>) -> PyResult<Bound<'_, pyo3::types::Py
 }
 
 /// The tuple `rmbp` returns.
-type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64);
+type RmbpOutput<'py> = (Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<bool>>, usize, bool, usize, usize, f64, Option<[[f64; 4]; 4]>);
 
 /// `rmbp filter` without NumPy: reads and parses the match file at `path` (values are the
 /// priors), runs the filter and formats the kept matches with their beliefs as a match file.
 /// `label` names the file in error messages. Returns `(kept_text, num_matches, num_kept,
-/// iterations, converged, num_compatible, num_incompatible, lambda)`.
+/// iterations, converged, num_compatible, num_incompatible, lambda, similarity)`.
 #[pyfunction]
 #[pyo3(name = "filter_match_file", signature = (path, label, options))]
 #[allow(clippy::type_complexity)]
@@ -304,7 +306,7 @@ fn py_filter_match_file(
     path: std::path::PathBuf,
     label: String,
     options: RmbpOptions,
-) -> PyResult<(String, usize, usize, usize, bool, usize, usize, f64)> {
+) -> PyResult<(String, usize, usize, usize, bool, usize, usize, f64, Option<[[f64; 4]; 4]>)> {
     let filter = Filter::from_options(options)?;
     let text = std::fs::read_to_string(&path).map_err(|error| {
         InvalidInputError::new_err(match error.kind() {
@@ -346,6 +348,7 @@ fn py_filter_match_file(
         result.num_compatible,
         result.num_incompatible,
         result.lambda,
+        result.similarity,
     ))
 }
 

@@ -151,6 +151,9 @@ pub struct RmbpResult {
     pub num_incompatible: usize,
     /// The λ used (of the last round).
     pub lambda: f64,
+    /// The similarity the scale-free consensus step found, as a 4x4 `T_target_source` with
+    /// `scale x rotation` in its upper-left block; `None` when that step did not run or gave up.
+    pub similarity: Option<[[f64; 4]; 4]>,
 }
 
 /// Filters matches `points_source[i] <-> points_target[i]`; `prior[i]` is the unary inlier
@@ -262,9 +265,11 @@ pub fn rmbp(
             if let Some(distance) = config.consensus_distance {
                 inliers = consensus(points_source, points_target, &inliers, distance)?;
             }
+            let mut similarity = None;
             if config.similarity_consensus {
-                if let Some(explained) = similarity_consensus(points_source, points_target, &inliers) {
+                if let Some((explained, pose)) = similarity_consensus(points_source, points_target, &inliers) {
                     inliers = explained;
+                    similarity = Some(pose);
                 }
             }
             return Ok(RmbpResult {
@@ -275,6 +280,7 @@ pub fn rmbp(
                 num_compatible,
                 num_incompatible,
                 lambda,
+                similarity,
             });
         }
         // Upper half (at least cascade_min_matches) by belief. When more

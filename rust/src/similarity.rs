@@ -62,6 +62,19 @@ struct Similarity {
 }
 
 impl Similarity {
+    /// As a 4x4 `T_target_source`: `scale x rotation` in the upper-left block.
+    fn matrix(&self) -> [[f64; 4]; 4] {
+        let mut m = [[0.0; 4]; 4];
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] = self.scale * self.rotation[(i, j)];
+            }
+            m[i][3] = self.translation[i];
+        }
+        m[3][3] = 1.0;
+        m
+    }
+
     /// The symmetric residual `|s R p + t - q| / sqrt(s)`: the geometric mean of the residual in
     /// the target's unit and in the source's, so the swapped problem scores alike.
     fn residual(&self, p: &Point3, q: &Point3) -> f64 {
@@ -132,7 +145,8 @@ fn median(values: &mut [f64]) -> f64 {
     *values.select_nth_unstable_by(mid, f64::total_cmp).1
 }
 
-/// The matches the LMedS similarity of the `kept` matches explains, or `None` (the caller keeps
+/// The matches the LMedS similarity of the `kept` matches explains, with that similarity as a 4x4
+/// `T_target_source` (least-squares on the final set), or `None` (the caller keeps
 /// RMBP's set) when fewer than [`MIN_KEPT`] are kept, no hypothesis is usable, or the tolerance
 /// exceeds [`MAX_TOLERANCE_TO_SPREAD`] of the kept points' spread.
 ///
@@ -142,7 +156,7 @@ fn median(values: &mut [f64]) -> f64 {
 /// hypothesis fits exactly); the set is every match
 /// of the whole input within it of the similarity, refitted by least squares on that set until it
 /// stops changing (at most [`REFITS`] times), the tolerance held.
-pub fn similarity_consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool]) -> Option<Vec<bool>> {
+pub fn similarity_consensus(points_source: &[Point3], points_target: &[Point3], kept: &[bool]) -> Option<(Vec<bool>, [[f64; 4]; 4])> {
     let kept_rows: Vec<usize> = (0..kept.len()).filter(|&i| kept[i]).collect();
     let k = kept_rows.len();
     if k < MIN_KEPT {
@@ -176,7 +190,7 @@ pub fn similarity_consensus(points_source: &[Point3], points_target: &[Point3], 
             Some((median(&mut residuals), h, fit))
         })
         .min_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)))?;
-    let (best_median, _, fit) = best;
+    let (best_median, _, mut fit) = best;
     let samples = scored.len() as f64;
     // A floor at rounding level, so that exact data (median 0) keeps its matches.
     let tolerance = (CHI3_99 / CHI3_MEDIAN * (1.0 + 5.0 / (samples - 3.0)) * best_median).max(1e-9 * spread);
@@ -192,12 +206,18 @@ pub fn similarity_consensus(points_source: &[Point3], points_target: &[Point3], 
             break;
         };
         let next = explained(&refit);
-        if next == set || next.iter().filter(|&&b| b).count() < 3 {
+        if next.iter().filter(|&&b| b).count() < 3 {
+            break;
+        }
+        // The refit explains `next`; when that is `set` again, it is the least-squares fit of
+        // the final set.
+        fit = refit;
+        if next == set {
             break;
         }
         set = next;
     }
-    Some(set)
+    Some((set, fit.matrix()))
 }
 
 #[cfg(test)]
@@ -235,7 +255,11 @@ mod tests {
         let (ps, qs) = matches(100, 2000, 3);
         // Kept: 60 of the true matches and 20 outliers.
         let kept: Vec<bool> = (0..ps.len()).map(|i| i < 60 || (100..120).contains(&i)).collect();
-        let set = similarity_consensus(&ps, &qs, &kept).unwrap();
+        let (set, pose) = similarity_consensus(&ps, &qs, &kept).unwrap();
+        // Scale 3.7 in the rotation block: its rows have norm 3.7.
+        let row = (pose[0][0].powi(2) + pose[0][1].powi(2) + pose[0][2].powi(2)).sqrt();
+        assert!((row - 3.7).abs() < 0.01, "{row}");
+        assert!((pose[0][3] - 1.0).abs() < 0.01 && (pose[1][3] + 2.0).abs() < 0.01, "{pose:?}");
         let true_found = (0..100).filter(|&i| set[i]).count();
         let wrong = (100..ps.len()).filter(|&i| set[i]).count();
         assert_eq!(true_found, 100);

@@ -134,7 +134,7 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
 def _filter(args: argparse.Namespace) -> int:
     options = _options(args)
     start = time.perf_counter()
-    kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_ = (
+    kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_, similarity = (
         _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), options)
     )
     seconds = time.perf_counter() - start
@@ -159,6 +159,8 @@ def _filter(args: argparse.Namespace) -> int:
         "rigid_distance": options["rigid_distance"],
         "consensus_distance": options["consensus_distance"],
         "similarity_consensus": options["similarity_consensus"],
+        # The similarity consensus step's T_target_source (scale x rotation in its 3x3 block), or None.
+        "similarity": similarity,
         "seconds": seconds,
     }
     if args.json:
