@@ -516,7 +516,7 @@ fn identity4() -> [[f64; 4]; 4] {
     std::array::from_fn(|i| std::array::from_fn(|j| if i == j { 1.0 } else { 0.0 }))
 }
 
-fn to_matrix4(rotation: &Matrix3<f64>, translation: &Vector3<f64>) -> [[f64; 4]; 4] {
+pub(crate) fn to_matrix4(rotation: &Matrix3<f64>, translation: &Vector3<f64>) -> [[f64; 4]; 4] {
     let mut m = identity4();
     for i in 0..3 {
         for j in 0..3 {

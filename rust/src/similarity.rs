@@ -16,7 +16,7 @@
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
 
-use crate::ransac::{is_degenerate, rotation_from_covariance};
+use crate::ransac::{is_degenerate, rotation_from_covariance, to_matrix4};
 use crate::{rng, Point3};
 
 /// 3-match hypotheses drawn (fixed seed). With half the kept matches true one draw in 8 is all
@@ -64,15 +64,7 @@ struct Similarity {
 impl Similarity {
     /// As a 4x4 `T_target_source`: `scale x rotation` in the upper-left block.
     fn matrix(&self) -> [[f64; 4]; 4] {
-        let mut m = [[0.0; 4]; 4];
-        for i in 0..3 {
-            for j in 0..3 {
-                m[i][j] = self.scale * self.rotation[(i, j)];
-            }
-            m[i][3] = self.translation[i];
-        }
-        m[3][3] = 1.0;
-        m
+        to_matrix4(&(self.rotation * self.scale), &self.translation)
     }
 
     /// The symmetric residual `|s R p + t - q| / sqrt(s)`: the geometric mean of the residual in
