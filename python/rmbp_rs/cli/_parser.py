@@ -23,7 +23,7 @@ __all__ = ["parser"]
 class _HelpFormatter(argparse.HelpFormatter):
     """argparse's formatter, sized to the terminal without `shutil`: argparse makes a formatter
     for every argument it adds, and the one it defaults to imports shutil (with bz2, lzma and
-    zlib, about 4 ms of `rmbp filter`'s start-up) for the terminal width alone."""
+    zlib, about 4 ms of a command's start-up) for the terminal width alone."""
 
     def __init__(self, prog: str, indent_increment: int = 2, max_help_position: int = 24, width: int | None = None):
         super().__init__(prog, indent_increment, max_help_position, _terminal_columns() if width is None else width)
@@ -55,10 +55,10 @@ class _ArgumentParser(argparse.ArgumentParser):
 
 def parser(only: str | None = None) -> argparse.ArgumentParser:
     """The `rmbp` parser with every command, or with `only` that one (same arguments and help)."""
-    parser = _ArgumentParser(prog="rmbp", description="Point-cloud matching with RMBP (Zhou et al. 2018).")
+    top = _ArgumentParser(prog="rmbp", description="Point-cloud matching with RMBP (Zhou et al. 2018).")
     # `prog` given: argparse would otherwise make a formatter to work it out (it is "rmbp").
-    commands = parser.add_subparsers(dest="command", required=True, prog="rmbp", parser_class=_ArgumentParser)
+    commands = top.add_subparsers(dest="command", required=True, prog="rmbp", parser_class=_ArgumentParser)
     for name, add in _COMMANDS.items():
         if only is None or name == only:
             add(commands)
-    return parser
+    return top
