@@ -49,6 +49,12 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=d.seed)
     parser.add_argument("--support-radius", type=float, default=0.12, help="patch half-side at the point, metres")
+    parser.add_argument(
+        "--orientation", default="centroid", choices=("centroid", "upright"),
+        help="centroid: each patch turned to its intensity centroid (rotation-invariant); upright: the image's own up "
+        "(cameras that do not roll far between scans)",
+    )  # fmt: skip
+    parser.add_argument("--init", default=None, help="an MVDesc weights file of the same model to start from (e.g. to continue a run under new patch settings)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -92,9 +98,10 @@ def run_train(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
             threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
+            init_weights=args.init,
         )  # fmt: skip
         train(
-            args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius),
+            args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius, orient=args.orientation == "centroid"),
             device=args.device, resume=args.resume, progress=not args.quiet,
         )  # fmt: skip
     except (ValueError, FileNotFoundError) as error:

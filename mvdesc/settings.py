@@ -34,6 +34,9 @@ class TrainSettings:
     init_tower: str | None = None
     """A TFeat state dict (`features.*` keys, e.g. `tfeat-liberty.params`) whose feature network
     initialises the tower before step 0; only for `tower="tfeat"`. Fusion and Conv7 start random."""
+    init_weights: str | None = None
+    """An MVDesc weights file of the same model spec whose every weight starts the run (a run
+    continued under new patch settings; the optimiser and the learning-rate schedule start afresh)."""
 
     def __post_init__(self) -> None:
         for name, low in (("steps", 1), ("batch", 2), ("epoch_steps", 1), ("checkpoint_every", 1), ("ref_stride", 1), ("points_per_ref", 1), ("min_views", 2)):
@@ -50,5 +53,9 @@ class TrainSettings:
             raise ValueError(f"threads: expected an int >= 1 or None, got {self.threads!r}")
         if self.init_tower is not None and not isinstance(self.init_tower, str):
             raise ValueError(f"init_tower: expected a path (str) or None, got {self.init_tower!r}")
+        if self.init_weights is not None and not isinstance(self.init_weights, str):
+            raise ValueError(f"init_weights: expected a path (str) or None, got {self.init_weights!r}")
+        if self.init_weights is not None and self.init_tower is not None:
+            raise ValueError("init_weights: give either init_weights or init_tower, not both")
         if not 0 < self.validation_fraction < 1:
             raise ValueError(f"validation_fraction: expected a number in (0, 1), got {self.validation_fraction!r}")

@@ -305,6 +305,8 @@ def train(
     if settings.init_tower is not None and not resume:
         # Before the frames and tracks (minutes): a wrong --init-tower fails at once.
         _init_tower(model, settings.init_tower, log)
+    if settings.init_weights is not None and not resume:
+        _init_weights(model, settings.init_weights, log)
     frames = load_frames(data, frame_ids, depth_scale=depth_scale)
     log(f"frames: {len(frames.frame_ids)} from {data} ({frame_ids.start}:{frame_ids.stop})")
     tracks = build_tracks(frames, settings, patch_settings, spec.views, log)
@@ -403,6 +405,20 @@ def _init_tower(model: MVDesc, path: str, log: Any) -> None:
     except Exception as error:
         raise ValueError(f"init_tower: {path!r} is not a TFeat state dict with `features.*` weights ({type(error).__name__}: {error})") from error
     log(f"tower initialised from {path} ({len(features)} tensors)")
+
+
+def _init_weights(model: MVDesc, path: str, log: Any) -> None:
+    """Loads an MVDesc weights file's every weight into `model` (same spec, strict)."""
+    from mvdesc.inference import _read_weights
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"init_weights: no such file {path!r}")
+    blob = _read_weights(Path(path))
+    if blob["spec"] != model.spec.to_dict():
+        raise ValueError(f"init_weights: {path!r} is of model {blob['spec']}, not {model.spec.to_dict()}")
+    model.load_state_dict(blob["state_dict"], strict=True)
+    steps = blob.get("training", {}).get("steps")
+    log(f"model initialised from {path} ({steps} steps of training)")
 
 
 def _write_weights(

@@ -101,7 +101,10 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     settings = TrainSettings(
         steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2
     )
-    meta = train(data, range(0, 40), out, ModelSpec(dim=32), settings, progress=False, log=lambda m: None)
+    # Upright patches of a wider support: the weights carry the patch settings they were trained with.
+    patch_settings = PatchSettings(support_radius=0.2, orient=False)
+    meta = train(data, range(0, 40), out, ModelSpec(dim=32), settings, patch_settings, progress=False, log=lambda m: None)
+    assert mvdesc.Describer(out).patch_settings == patch_settings
     state = torch.load(out.with_name(out.name + ".ckpt"), weights_only=False)
     losses = [h["loss"] for h in state["history"] if "loss" in h]
     assert losses[-1] < losses[0]
@@ -112,6 +115,19 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     assert more["training"]["steps"] == 30
     described = mvdesc.Describer(out).describe_patches(torch.rand(4, 3, 32, 32) * 255)
     assert described.shape == (4, 32)
+    # --init: a run started from these weights starts from every one of them.
+    from mvdesc.training import _init_weights
+
+    started = MVDesc(dim=32)
+    _init_weights(started, str(out), lambda m: None)
+    trained = mvdesc.Describer(out).model.state_dict()
+    assert all(torch.equal(v, trained[k]) for k, v in started.state_dict().items())
+    with pytest.raises(ValueError, match="init_weights: .* is of model"):
+        _init_weights(MVDesc(dim=128), str(out), lambda m: None)
+    with pytest.raises(FileNotFoundError, match="init_weights: no such file"):
+        _init_weights(started, str(tmp_path / "none.pt"), lambda m: None)
+    with pytest.raises(ValueError, match="init_weights: give either"):
+        TrainSettings(init_weights=str(out), init_tower="tfeat.params")
 
 
 def test_tfeat_tower_starts_from_tfeat_and_ignores_exposure(tmp_path):
