@@ -28,15 +28,22 @@ from rmbp_rs.stress import transform_points
 __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 
 # Method -> the descriptor sets it unites ("fpfh", a shipped MVDesc weights name, or "tfeat").
-# `mvdesc-32-pool` (view pooling, no Fuseption branch) had the default's full budget (3,983 steps);
-# `mvdesc-32-step400` (the default run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
+# `mvdesc-32` (upright patches of 0.2 m half-side) and `mvdesc-32-centroid` (the same with each patch
+# turned to its intensity centroid) both continued `mvdesc-32-r12` (0.12 m, centroid: the first
+# shipped default) for the same number of steps, so the pair isolates the orientation and each
+# against `mvdesc-32-r12` the support and the extra steps together. The ablations below were
+# trained like `mvdesc-32-r12`, and are its comparisons.
+# `mvdesc-32-pool` (view pooling, no Fuseption branch) had `mvdesc-32-r12`'s full budget (3,983
+# steps); `mvdesc-32-step400` (that run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
 # view pooling, same settings) have the budget of `mvdesc-128` and `mvdesc-32-single`, so that every
-# ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is the default's architecture on
-# TFeat's tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400
-# of a run with the default's settings: against `mvdesc-32-step400`, what the start is worth.
+# ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is that architecture on TFeat's
+# tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400 of a run
+# with the same settings: against `mvdesc-32-step400`, what the start is worth.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),
     "mvdesc-32": ("mvdesc-32",),
+    "mvdesc-32-centroid": ("mvdesc-32-centroid",),
+    "mvdesc-32-r12": ("mvdesc-32-r12",),
     "mvdesc-32-step400": ("mvdesc-32-step400",),
     "mvdesc-128": ("mvdesc-128",),
     "mvdesc-32-pool": ("mvdesc-32-pool",),
