@@ -3,7 +3,7 @@
 - `MVDesc` (`mvdesc.model`): towers with shared weights, Fuseption-ResNet or view-pooling fusion,
   Conv7, L2 normalisation.
 - `mvdesc.patches`: which frames see a 3-D point (occlusion test), views spread in direction,
-  oriented patches of a fixed metric support.
+  patches of a fixed metric support, turned to their intensity centroid or upright.
 - `mvdesc.training` / `python -m mvdesc` (also `rmbp train-mvdesc`): tracks from a posed RGB-D
   sequence, pairs made on the fly, the double-margin contrastive loss.
 - `Describer` (`mvdesc.inference`): shipped weights (`available_weights()`), descriptors of points.

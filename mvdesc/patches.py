@@ -10,7 +10,8 @@ Three steps, each batched over points (no per-pixel Python loops):
    seen by fewer frames repeats the ones there are; `ViewSelection.num_distinct` says so.
 3. `extract_patches`: square patches covering a fixed metric support radius around each
    projection (pixel radius = focal x radius / depth), turned so that the patch's intensity
-   centroid points along +x (ORB's orientation), sampled bilinearly from an image pyramid level
+   centroid points along +x (ORB's orientation) or, with `orient=False`, left upright in the
+   image (the shipped model: cameras rarely roll far between scans, and the turn is noisy), sampled bilinearly from an image pyramid level
    whose pixel matches the sample spacing (so a large support does not alias).
 
 Frames are given as arrays: `gray` (F, H, W) uint8, `depth` (F, H, W) float32 metres (0 =
@@ -48,7 +49,7 @@ class PatchSettings:
             `depth_tolerance + depth_tolerance_per_metre * point depth` (Kinect noise grows with depth).
         depth_tolerance_per_metre: see above.
         border: projections closer than this many pixels to the image edge are not views.
-        orient: turn each patch to its intensity-centroid direction.
+        orient: turn each patch to its intensity-centroid direction (False: upright in its image).
     """
 
     support_radius: float = 0.12
