@@ -11,8 +11,9 @@ Three steps, each batched over points (no per-pixel Python loops):
 3. `extract_patches`: square patches covering a fixed metric support radius around each
    projection (pixel radius = focal x radius / depth), turned so that the patch's intensity
    centroid points along +x (ORB's orientation) or, with `orient=False`, left upright in the
-   image (the shipped model: cameras rarely roll far between scans, and the turn is noisy), sampled bilinearly from an image pyramid level
-   whose pixel matches the sample spacing (so a large support does not alias).
+   image (the shipped model: cameras rarely roll far between scans, and the turn is noisy),
+   sampled bilinearly from an image pyramid level whose pixel matches the sample spacing (so a
+   large support does not alias).
 
 Frames are given as arrays: `gray` (F, H, W) uint8, `depth` (F, H, W) float32 metres (0 =
 missing), `intrinsics` (3, 3) and `T_ref_camera` (F, 4, 4) camera-to-reference poses; points are

@@ -30,7 +30,8 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # Method -> the descriptor sets it unites ("fpfh", a shipped MVDesc weights name, or "tfeat").
 # `mvdesc-32` (upright patches of 0.2 m half-side) and `mvdesc-32-centroid` (the same with each patch
 # turned to its intensity centroid) both continued `mvdesc-32-r12` (0.12 m, centroid: the first
-# shipped default) for the same number of steps, so the pair isolates the orientation and each
+# shipped default) for the same 85 minutes (3,622 and 3,361 steps: an upright patch is cut once, a
+# turned one twice), so the pair isolates the orientation and each
 # against `mvdesc-32-r12` the support and the extra steps together. The ablations below were
 # trained like `mvdesc-32-r12`, and are its comparisons.
 # `mvdesc-32-pool` (view pooling, no Fuseption branch) had `mvdesc-32-r12`'s full budget (3,983
