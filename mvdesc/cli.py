@@ -10,12 +10,15 @@ __all__ = ["add_train_arguments", "run_train"]
 
 def _frames(text: str) -> range:
     try:
-        start, stop = (int(part) for part in text.split(":"))
+        parts = [int(part) for part in text.split(":")]
+        if len(parts) not in (2, 3):
+            raise ValueError
     except ValueError:
-        raise argparse.ArgumentTypeError(f"--frames: expected START:STOP (e.g. 0:600), got {text!r}") from None
-    if start < 0 or stop <= start:
-        raise argparse.ArgumentTypeError(f"--frames: expected 0 <= START < STOP, got {text!r}")
-    return range(start, stop)
+        raise argparse.ArgumentTypeError(f"--frames: expected START:STOP or START:STOP:STEP (e.g. 0:600), got {text!r}") from None
+    start, stop, step = (*parts, 1) if len(parts) == 2 else parts
+    if start < 0 or stop <= start or step < 1:
+        raise argparse.ArgumentTypeError(f"--frames: expected 0 <= START < STOP and STEP >= 1, got {text!r}")
+    return range(start, stop, step)
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
@@ -23,7 +26,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
 
     d = TrainSettings()
     parser.add_argument("--data", required=True, help="a posed RGB-D sequence folder (7-Scenes layout)")
-    parser.add_argument("--frames", type=_frames, required=True, help="START:STOP, the frames to train on")
+    parser.add_argument("--frames", type=_frames, required=True, help="START:STOP[:STEP], the frames to train on (every STEP-th: a smaller copy to carry)")
     parser.add_argument("--out", required=True, help="the weights file to write (.pt); OUT.ckpt and OUT.curve.png beside it")
     parser.add_argument("--dim", type=int, default=32, choices=(32, 128), help="descriptor dimension")
     parser.add_argument(
@@ -48,6 +51,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     parser.add_argument("--keep-at", type=int, nargs="*", default=(), help="steps at which to keep a copy of the weights as OUT@STEP.pt")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--seed", type=int, default=d.seed)
+    parser.add_argument(
+        "--points-per-ref", type=int, default=d.points_per_ref,
+        help="points drawn from each reference frame's depth (every 5th frame loaded) to make tracks",
+    )  # fmt: skip
     parser.add_argument("--support-radius", type=float, default=0.12, help="patch half-side at the point, metres")
     parser.add_argument(
         "--orientation", default="centroid", choices=("centroid", "upright"),
@@ -98,7 +105,7 @@ def run_train(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
             threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
-            init_weights=args.init,
+            init_weights=args.init, points_per_ref=args.points_per_ref,
         )  # fmt: skip
         train(
             args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius, orient=args.orientation == "centroid"),

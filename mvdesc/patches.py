@@ -208,15 +208,8 @@ def _sample(
 ) -> torch.Tensor:
     """(N, size, size) patches: a grid of `size` samples over [-r, r]^2, turned by `angle`."""
     n = len(frame)
-    steps = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2 - 1  # cell centres in [-1, 1]
-    gy, gx = torch.meshgrid(steps, steps, indexing="ij")
-    cos, sin = torch.cos(angle).view(n, 1, 1), torch.sin(angle).view(n, 1, 1)
-    r = radius_px.view(n, 1, 1)
-    x = centre[:, 0].view(n, 1, 1) + r * (cos * gx - sin * gy)
-    y = centre[:, 1].view(n, 1, 1) + r * (sin * gx + cos * gy)
-    spacing = 2 * radius_px / size
-    level = torch.clamp(torch.floor(torch.log2(spacing.clamp(min=1.0))), 0, len(pyramid) - 1).long()
-    out = torch.empty((n, size, size), dtype=torch.float32)
+    x, y, level = _sample_grid(len(pyramid), centre, radius_px, angle, size)
+    out = torch.empty((n, size, size), dtype=torch.float32, device=centre.device)
     # One grid_sample per (frame, pyramid level) present: each samples all of that image's views
     # at once (bilinear, edge-clamped), so the loop runs over images, never over pixels.
     group = frame * len(pyramid) + level
@@ -236,10 +229,48 @@ def _sample(
     return out
 
 
+def _sample_grid(
+    levels: int, centre: torch.Tensor, radius_px: torch.Tensor, angle: torch.Tensor, size: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The (N, size, size) level-0 pixel coordinates of each patch's samples, and its pyramid
+    level: the one whose pixel is not larger than the sample spacing."""
+    n = len(centre)
+    steps = (torch.arange(size, dtype=torch.float32, device=centre.device) + 0.5) / size * 2 - 1  # cell centres in [-1, 1]
+    gy, gx = torch.meshgrid(steps, steps, indexing="ij")
+    cos, sin = torch.cos(angle).view(n, 1, 1), torch.sin(angle).view(n, 1, 1)
+    r = radius_px.view(n, 1, 1)
+    x = centre[:, 0].view(n, 1, 1) + r * (cos * gx - sin * gy)
+    y = centre[:, 1].view(n, 1, 1) + r * (sin * gx + cos * gy)
+    spacing = 2 * radius_px / size
+    level = torch.clamp(torch.floor(torch.log2(spacing.clamp(min=1.0))), 0, levels - 1).long()
+    return x, y, level
+
+
+def _sample_gather(
+    pyramid: list[torch.Tensor],
+    frame: torch.Tensor,
+    centre: torch.Tensor,
+    radius_px: torch.Tensor,
+    angle: torch.Tensor,
+    size: int,
+) -> torch.Tensor:
+    """`_sample`'s patches by one indexed bilinear read per pyramid level present, whatever the
+    number of images. Level lv's pixel i covers level 0's pixels [i s, (i + 1) s), so a level-0
+    coordinate x reads level lv at (x + 0.5) / s - 0.5, where grid_sample (align_corners=False)
+    reads it too; both clamp to the image's edge."""
+    x, y, level = _sample_grid(len(pyramid), centre, radius_px, angle, size)
+    out = torch.empty((len(frame), size, size), dtype=torch.float32, device=centre.device)
+    for lv in torch.unique(level).tolist():
+        rows = torch.nonzero(level == lv).squeeze(1)
+        scale = 2.0**lv
+        out[rows] = _bilinear(pyramid[lv], frame[rows], (x[rows] + 0.5) / scale - 0.5, (y[rows] + 0.5) / scale - 0.5)
+    return out
+
+
 def _centroid_angle(patches: torch.Tensor) -> torch.Tensor:
     """ORB's orientation: the angle of the intensity centroid within the inscribed disc."""
     size = patches.shape[-1]
-    steps = (torch.arange(size, dtype=torch.float32) + 0.5) / size * 2 - 1
+    steps = (torch.arange(size, dtype=torch.float32, device=patches.device) + 0.5) / size * 2 - 1
     gy, gx = torch.meshgrid(steps, steps, indexing="ij")
     disc = (gx**2 + gy**2 <= 1).to(torch.float32)
     weights = patches * disc
@@ -258,32 +289,39 @@ def extract_patches(
     radius_scale: NDArray[np.float32] | None = None,
     extra_angle: NDArray[np.float32] | None = None,
     pyramid: list[torch.Tensor] | None = None,
+    gather: bool = False,
 ) -> torch.Tensor:
     """(N, size, size) float32 patches in [0, 255] for N (frame, pixel, depth) views.
 
     `radius_scale` and `extra_angle` (per view) are training augmentations: a jittered support and
     a turn added after orientation normalisation. `pyramid` (from a previous call's images) replaces
-    `gray`.
+    `gray`; the patches are cut where it lies (a GPU's pyramid gives patches on the GPU).
+    `gather=True` samples each pyramid level in one indexed read instead of one `grid_sample`
+    per image and level (the same bilinear, edge-clamped values up to float rounding): training's
+    choice, whose batches touch hundreds of images, where the per-image calls cost more than the
+    sampling; descriptors keep the per-image path, so cached figures stay reproducible.
     """
     if pyramid is None:
         if gray is None:
             raise ValueError("gray: the images are needed when no pyramid is given")
         images = torch.as_tensor(np.asarray(gray), dtype=torch.float32) if not isinstance(gray, torch.Tensor) else gray.float()
         pyramid = _pyramid(images, 5)
-    frame = torch.as_tensor(np.asarray(frames, dtype=np.int64))
-    centre = torch.as_tensor(np.asarray(pixels, dtype=np.float32))
-    z = torch.as_tensor(np.asarray(depth, dtype=np.float32)).clamp(min=1e-3)
+    device = pyramid[0].device
+    frame = torch.as_tensor(np.asarray(frames, dtype=np.int64), device=device)
+    centre = torch.as_tensor(np.asarray(pixels, dtype=np.float32), device=device)
+    z = torch.as_tensor(np.asarray(depth, dtype=np.float32), device=device).clamp(min=1e-3)
     radius_px = float(focal) * float(settings.support_radius) / z
     if radius_scale is not None:
-        radius_px = radius_px * torch.as_tensor(np.asarray(radius_scale, dtype=np.float32))
-    angle = torch.zeros(len(frame), dtype=torch.float32)
+        radius_px = radius_px * torch.as_tensor(np.asarray(radius_scale, dtype=np.float32), device=device)
+    angle = torch.zeros(len(frame), dtype=torch.float32, device=device)
+    sample = _sample_gather if gather else _sample
     if settings.orient:
         # A first, upright pass measures the orientation; the second cuts the turned patch.
         # (at half resolution: a centroid needs no fine detail)
-        angle = _centroid_angle(_sample(pyramid, frame, centre, radius_px, angle, max(8, size // 2)) - 128.0)
+        angle = _centroid_angle(sample(pyramid, frame, centre, radius_px, angle, max(8, size // 2)) - 128.0)
     if extra_angle is not None:
-        angle = angle + torch.as_tensor(np.asarray(extra_angle, dtype=np.float32))
-    return _sample(pyramid, frame, centre, radius_px, angle, size)
+        angle = angle + torch.as_tensor(np.asarray(extra_angle, dtype=np.float32), device=device)
+    return sample(pyramid, frame, centre, radius_px, angle, size)
 
 
 def _check_inputs(points: object, gray: object, depth: object, intrinsics: object, T_ref_camera: object) -> None:

@@ -118,12 +118,19 @@ def _neighbours(points: NDArray[np.float64], near: float, far: float, chunk: int
 class PairSampler:
     """Batches of positive pairs (two disjoint view sets of one point) with augmentation."""
 
-    def __init__(self, frames: Frames, tracks: Tracks, spec: ModelSpec, patch_settings: PatchSettings, seed: int) -> None:
+    def __init__(
+        self, frames: Frames, tracks: Tracks, spec: ModelSpec, patch_settings: PatchSettings, seed: int, device: str = "cpu"
+    ) -> None:
         self.tracks = tracks
         self.spec = spec
         self.patch_settings = patch_settings
         self.focal = float(frames.intrinsics[0, 0])
-        self.pyramid = _pyramid(torch.as_tensor(frames.gray, dtype=torch.float32), 5)
+        # On a GPU the images live there and patches are cut there, by one indexed read per
+        # pyramid level (`gather`): per-image grid_sample calls, hundreds per batch, would leave
+        # the GPU waiting. The CPU keeps the per-image path, so CPU runs stay as they were.
+        self.device = torch.device(device)
+        self.pyramid = _pyramid(torch.as_tensor(frames.gray, dtype=torch.float32, device=self.device), 5)
+        self.gather = self.device.type != "cpu"
         self.rng = np.random.default_rng(seed)
 
     def _points(self, batch: int) -> NDArray[np.int64]:
@@ -165,11 +172,11 @@ class PairSampler:
         size = self.spec.patch_size
         patches = extract_patches(
             None, frame, pixels, depth, self.focal, size=size, settings=self.patch_settings,
-            radius_scale=radius_scale, extra_angle=angle, pyramid=self.pyramid,
+            radius_scale=radius_scale, extra_angle=angle, pyramid=self.pyramid, gather=self.gather,
         )  # fmt: skip
         if augment:
-            contrast = torch.as_tensor(self.rng.uniform(0.8, 1.2, size=(n, 1, 1)), dtype=torch.float32)
-            brightness = torch.as_tensor(self.rng.uniform(-20, 20, size=(n, 1, 1)), dtype=torch.float32)
+            contrast = torch.as_tensor(self.rng.uniform(0.8, 1.2, size=(n, 1, 1)), dtype=torch.float32, device=self.device)
+            brightness = torch.as_tensor(self.rng.uniform(-20, 20, size=(n, 1, 1)), dtype=torch.float32, device=self.device)
             patches = ((patches - 128) * contrast + 128 + brightness).clamp(0, 255)
         return normalise(patches).reshape(len(rows), frames.shape[1], size, size)
 
@@ -177,7 +184,8 @@ class PairSampler:
         """(A, B, points): two (size, V, S, S) view-set batches of the same points, and the points."""
         rows = self._points(size)
         a, b = self._view_sets(rows)
-        return self._cut(rows, a, augment), self._cut(rows, b, augment), torch.as_tensor(self.tracks.points[rows], dtype=torch.float32)
+        points = torch.as_tensor(self.tracks.points[rows], dtype=torch.float32, device=self.device)
+        return self._cut(rows, a, augment), self._cut(rows, b, augment), points
 
 
 def contrastive_loss(
@@ -211,7 +219,7 @@ def _validate(model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, tor
     model.eval()
     stats: dict[str, list[float]] = {"accuracy": [], "fpr95": []}
     for a, b, points in batches:
-        da, db = model(a.to(device)).cpu(), model(b.to(device)).cpu()
+        da, db, points = model(a.to(device)).cpu(), model(b.to(device)).cpu(), points.cpu()
         stats["accuracy"].append(contrastive_loss(da, db, points)[1]["accuracy"])
         positive = (da - db).norm(dim=1)
         negative = (da - db.roll(1, dims=0)).norm(dim=1)
@@ -308,13 +316,15 @@ def train(
     if settings.init_weights is not None and not resume:
         _init_weights(model, settings.init_weights, log)
     frames = load_frames(data, frame_ids, depth_scale=depth_scale)
-    log(f"frames: {len(frames.frame_ids)} from {data} ({frame_ids.start}:{frame_ids.stop})")
+    log(f"frames: {len(frames.frame_ids)} from {data} ({_range_text(frame_ids)})")
     tracks = build_tracks(frames, settings, patch_settings, spec.views, log)
     order = np.random.default_rng(settings.seed).permutation(len(tracks.points))
     num_val = max(1, int(settings.validation_fraction * len(order)))
     train_tracks, val_tracks = tracks.subset(np.sort(order[num_val:])), tracks.subset(np.sort(order[:num_val]))
-    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed)
-    val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1)
+    if torch.device(device).type == "cuda":
+        torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick its kernels once
+    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device)
+    val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1, device)
     val_batches = [val_sampler.batch(min(256, len(val_tracks.points)), augment=False) for _ in range(4)]
     if settings.optimizer == "sgd":
         optimizer: torch.optim.Optimizer = torch.optim.SGD(
@@ -339,7 +349,7 @@ def train(
         scheduler.load_state_dict(state["scheduler"])
         step, history, trained_seconds = state["step"], state["history"], state["trained_seconds"]
         sampler.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(state["torch_rng"].cpu())  # map_location may have moved it to the GPU
         log(f"resume: from step {step}")
     model.train()
     smoothed: dict[str, float] = {}
@@ -392,6 +402,11 @@ def train(
     return metadata
 
 
+def _range_text(frame_ids: range) -> str:
+    """START:STOP, or START:STOP:STEP (the command line's spelling)."""
+    return f"{frame_ids.start}:{frame_ids.stop}" + (f":{frame_ids.step}" if frame_ids.step != 1 else "")
+
+
 def _init_tower(model: MVDesc, path: str, log: Any) -> None:
     """Loads a TFeat state dict's feature network into `model.tower` (strict: every weight)."""
     if model.spec.tower != "tfeat":
@@ -434,6 +449,7 @@ def _write_weights(
         "training": {
             "data": str(Path(data).resolve().name),
             "frames": [frame_ids.start, frame_ids.stop],
+            "frame_step": frame_ids.step,
             "tracks": num_tracks,
             "validation_tracks": num_val,
             "steps": step,

@@ -91,6 +91,44 @@ def test_patches_follow_the_metric_support():
     assert float(large.std()) < float(small.std())
 
 
+@pytest.mark.parametrize("orient", [False, True])
+def test_training_gather_cuts_the_patches_grid_sample_cuts(orient):
+    # Training (and a GPU) cuts patches by one indexed read per pyramid level; descriptors use one
+    # grid_sample per image and level. Same bilinear, edge-clamped samples: supports from 2 to 90
+    # pixels (every pyramid level), centres up to and past the image's edge, any turn.
+    from mvdesc.patches import _pyramid, extract_patches
+
+    rng = np.random.default_rng(1)
+    gray = rng.integers(0, 256, size=(7, 120, 160)).astype(np.uint8)
+    n = 300
+    frames = rng.integers(0, 7, size=n)
+    pixels = (rng.uniform(-10, 1, size=(n, 2)) * [17, 13]).astype(np.float32) + [150, 110]
+    depth = rng.uniform(0.3, 4.0, size=n).astype(np.float32)
+    settings = PatchSettings(support_radius=0.2, orient=orient)
+    kwargs = dict(size=32, settings=settings, extra_angle=rng.normal(0, 1, size=n).astype(np.float32))
+    pyramid = _pyramid(torch.as_tensor(gray, dtype=torch.float32), 5)
+    grid = extract_patches(None, frames, pixels, depth, 100.0, pyramid=pyramid, **kwargs)
+    gather = extract_patches(None, frames, pixels, depth, 100.0, pyramid=pyramid, gather=True, **kwargs)
+    assert grid.shape == gather.shape == (n, 32, 32)
+    # Rounding of the coordinates (about 1e-5 px) shows as 0.01 grey levels on this white noise;
+    # through the centroid's turn (orient) as up to 0.2. Half a pixel off would be tens of levels.
+    assert float((grid - gather).abs().max()) < (0.5 if orient else 0.05), "the two paths differ by more than float rounding"
+
+
+def test_training_frames_may_skip_frames():
+    # --frames START:STOP:STEP: every STEP-th frame (a copy small enough to carry to a GPU machine).
+    import argparse
+
+    from mvdesc.cli import _frames
+    from mvdesc.training import _range_text
+
+    assert _frames("0:600") == range(0, 600) and _frames("0:600:2") == range(0, 600, 2)
+    assert _range_text(range(0, 600, 2)) == "0:600:2" and _range_text(range(0, 600)) == "0:600"
+    for bad in ("0:600:0", "5:5", "0", "a:b", "0:10:2:1", "-1:10"):
+        with pytest.raises(argparse.ArgumentTypeError, match="--frames"):
+            _frames(bad)
+
+
 def test_training_a_few_steps_lowers_the_loss(tmp_path):
     data = require_data("7scenes-redkitchen")
     from mvdesc.model import ModelSpec
@@ -108,7 +146,7 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     state = torch.load(out.with_name(out.name + ".ckpt"), weights_only=False)
     losses = [h["loss"] for h in state["history"] if "loss" in h]
     assert losses[-1] < losses[0]
-    assert meta["training"]["frames"] == [0, 40] and meta["training"]["steps"] == 24
+    assert meta["training"]["frames"] == [0, 40] and meta["training"]["frame_step"] == 1 and meta["training"]["steps"] == 24
     assert out.with_name("tiny.curve.png").is_file()
     # Resuming continues from the checkpoint's step.
     more = train(data, range(0, 40), out, ModelSpec(dim=32), TrainSettings(**{**settings.__dict__, "steps": 30}), resume=True, progress=False, log=lambda m: None)
