@@ -3,13 +3,14 @@
 choice (650->600, 750->650, 900->800, 950->850; they are also among the descriptors suite's pairs,
 which `benches/REPORT.md` says).
 
-    .venv/bin/python benches/tune_mvdesc_patches.py HARNESS_OUT [--threads 2] [--weights W.pt ...]
+    .venv/bin/python benches/tune_mvdesc_patches.py HARNESS_OUT [--threads 2] [--weights W.pt ...] [--no-tfeat]
 
 HARNESS_OUT is a folder a `rmbp bench descriptors` run wrote (its `cache/pairs/` holds the pairs'
 keypoints and truth). Without `--weights` it runs TFeat's fixed Liberty weights (centre view, 32x32)
 on centroid-turned, gradient-turned and upright patches of several support radii, which fits no model
-to these pairs; `--weights` adds MVDesc weights files (cut as each was trained). Prints the machine,
-each pair's precision and the mean.
+to these pairs; `--weights` adds MVDesc weights files (cut as each was trained), and `--no-tfeat`
+runs those alone (to choose among training runs). Prints the machine, each pair's precision and the
+mean.
 """
 
 from __future__ import annotations
@@ -57,6 +58,7 @@ def main() -> int:
     parser.add_argument("harness_out", type=Path)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--weights", nargs="*", default=[])
+    parser.add_argument("--no-tfeat", action="store_true", help="only the --weights files")
     args = parser.parse_args()
     import torch
 
@@ -95,15 +97,16 @@ def main() -> int:
         print(f"{name:44s} " + " ".join(f"{p:.3f}" for p in precision) + f"  mean {np.mean(precision):.3f}  ({time.perf_counter() - start:.0f} s)", flush=True)
 
     tfeat_path = DATA / "tfeat" / "tfeat-liberty.params"
-    for radius in (0.12, 0.2):
+    for radius in (0.12, 0.2) if not args.no_tfeat else ():
         run(f"TFeat, centroid-turned, {radius} m", load_tfeat(tfeat_path, PatchSettings(support_radius=radius)).describe)
     centroid = patches_module._centroid_angle
     patches_module._centroid_angle = lambda p: gradient_angle(p + 128.0)
     try:
-        run("TFeat, gradient-turned, 0.12 m", load_tfeat(tfeat_path, PatchSettings()).describe)
+        if not args.no_tfeat:
+            run("TFeat, gradient-turned, 0.12 m", load_tfeat(tfeat_path, PatchSettings()).describe)
     finally:
         patches_module._centroid_angle = centroid
-    for radius in (0.08, 0.12, 0.16, 0.2, 0.25, 0.3):
+    for radius in (0.08, 0.12, 0.16, 0.2, 0.25, 0.3) if not args.no_tfeat else ():
         run(f"TFeat, upright, {radius} m", load_tfeat(tfeat_path, PatchSettings(support_radius=radius, orient=False)).describe)
     for weights in args.weights:
         run(f"MVDesc {Path(weights).name}", Describer(weights).describe)

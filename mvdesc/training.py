@@ -392,6 +392,10 @@ def train(
         if step % settings.checkpoint_every == 0:
             history.append({"step": step, **smoothed, **_validate(model, val_batches, device)})
             save_checkpoint()
+            if not progress:
+                # Without the bar, a line per checkpoint: a remote run's log shows its pace.
+                rate = (step - session_start_step) * settings.batch / (time.monotonic() - started)
+                log(f"step {step}: loss {smoothed['loss']:.4f}, held-out accuracy {history[-1]['val_accuracy']:.3f}, {rate:.0f} pairs/s")
     if progress:
         sys.stderr.write("\n")
     final = _validate(model, val_batches, device)

@@ -32,10 +32,11 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # turned to its intensity centroid) both continued `mvdesc-32-r12` (0.12 m, centroid: the first
 # shipped default) for the same 85 minutes (3,622 and 3,361 steps: an upright patch is cut once, a
 # turned one twice), so the pair isolates the orientation and each
-# against `mvdesc-32-r12` the support and the extra steps together. The ablations below were
-# trained like `mvdesc-32-r12`, and are its comparisons.
-# `mvdesc-32-pool` (view pooling, no Fuseption branch) had `mvdesc-32-r12`'s full budget (3,983
-# steps); `mvdesc-32-step400` (that run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
+# against `mvdesc-32-r12` the support and the extra steps together. `mvdesc-32-pool` (view
+# pooling, no Fuseption branch) was trained as `mvdesc-32` was, at every step: `mvdesc-32-pool-r12`
+# (3,983 steps like `mvdesc-32-r12`), then from its weights 3,622 steps of upright 0.2 m patches.
+# The other ablations were trained like `mvdesc-32-r12`, and are its comparisons:
+# `mvdesc-32-step400` (that run's snapshot) and `mvdesc-32-pool-step400` (a 400-step run of
 # view pooling, same settings) have the budget of `mvdesc-128` and `mvdesc-32-single`, so that every
 # ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is that architecture on TFeat's
 # tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400 of a run
@@ -48,6 +49,7 @@ DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "mvdesc-32-step400": ("mvdesc-32-step400",),
     "mvdesc-128": ("mvdesc-128",),
     "mvdesc-32-pool": ("mvdesc-32-pool",),
+    "mvdesc-32-pool-r12": ("mvdesc-32-pool-r12",),
     "mvdesc-32-pool-step400": ("mvdesc-32-pool-step400",),
     "mvdesc-32-single": ("mvdesc-32-single",),
     "mvdesc-32-tfeat-step400": ("mvdesc-32-tfeat-step400",),

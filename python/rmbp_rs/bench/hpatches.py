@@ -46,6 +46,7 @@ HPATCHES_METHODS: dict[str, str] = {
     "mvdesc-32-step400": "mvdesc-32-step400",
     "mvdesc-128": "mvdesc-128",
     "mvdesc-32-pool": "mvdesc-32-pool",
+    "mvdesc-32-pool-r12": "mvdesc-32-pool-r12",
     "mvdesc-32-pool-step400": "mvdesc-32-pool-step400",
     "mvdesc-32-single": "mvdesc-32-single",
     "mvdesc-32-tfeat-step400": "mvdesc-32-tfeat-step400",
