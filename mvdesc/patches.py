@@ -205,36 +205,17 @@ def _sample(
     radius_px: torch.Tensor,
     angle: torch.Tensor,
     size: int,
+    gather: bool = False,
 ) -> torch.Tensor:
-    """(N, size, size) patches: a grid of `size` samples over [-r, r]^2, turned by `angle`."""
+    """(N, size, size) patches: a grid of `size` samples over [-r, r]^2, turned by `angle`, from
+    the pyramid level whose pixel is not larger than the sample spacing.
+
+    Level lv's pixel i covers level 0's pixels [i s, (i + 1) s), s = 2^lv, so a level-0 coordinate
+    x reads level lv at (x + 0.5) / s - 0.5. By default one grid_sample per (frame, level) present
+    samples all of that image's views at once; `gather` reads each level once for all images
+    (`_bilinear`), the same bilinear, edge-clamped values up to float rounding.
+    """
     n = len(frame)
-    x, y, level = _sample_grid(len(pyramid), centre, radius_px, angle, size)
-    out = torch.empty((n, size, size), dtype=torch.float32, device=centre.device)
-    # One grid_sample per (frame, pyramid level) present: each samples all of that image's views
-    # at once (bilinear, edge-clamped), so the loop runs over images, never over pixels.
-    group = frame * len(pyramid) + level
-    for key in torch.unique(group).tolist():
-        rows = torch.nonzero(group == key).squeeze(1)
-        image_index, lv = divmod(int(key), len(pyramid))
-        image = pyramid[lv][image_index]
-        height, width = image.shape
-        scale = 2.0**lv
-        # Level lv's pixel i covers level 0's pixels [i * s, (i + 1) * s); grid_sample's
-        # align_corners=False maps pixel i's centre to (2 i + 1) / W - 1.
-        gx_norm = (x[rows] + 0.5) / scale / width * 2 - 1
-        gy_norm = (y[rows] + 0.5) / scale / height * 2 - 1
-        grid = torch.stack([gx_norm, gy_norm], dim=-1).reshape(1, -1, size, 2)
-        sampled = F.grid_sample(image[None, None], grid, mode="bilinear", padding_mode="border", align_corners=False)
-        out[rows] = sampled.reshape(len(rows), size, size)
-    return out
-
-
-def _sample_grid(
-    levels: int, centre: torch.Tensor, radius_px: torch.Tensor, angle: torch.Tensor, size: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The (N, size, size) level-0 pixel coordinates of each patch's samples, and its pyramid
-    level: the one whose pixel is not larger than the sample spacing."""
-    n = len(centre)
     steps = (torch.arange(size, dtype=torch.float32, device=centre.device) + 0.5) / size * 2 - 1  # cell centres in [-1, 1]
     gy, gx = torch.meshgrid(steps, steps, indexing="ij")
     cos, sin = torch.cos(angle).view(n, 1, 1), torch.sin(angle).view(n, 1, 1)
@@ -242,28 +223,28 @@ def _sample_grid(
     x = centre[:, 0].view(n, 1, 1) + r * (cos * gx - sin * gy)
     y = centre[:, 1].view(n, 1, 1) + r * (sin * gx + cos * gy)
     spacing = 2 * radius_px / size
-    level = torch.clamp(torch.floor(torch.log2(spacing.clamp(min=1.0))), 0, levels - 1).long()
-    return x, y, level
-
-
-def _sample_gather(
-    pyramid: list[torch.Tensor],
-    frame: torch.Tensor,
-    centre: torch.Tensor,
-    radius_px: torch.Tensor,
-    angle: torch.Tensor,
-    size: int,
-) -> torch.Tensor:
-    """`_sample`'s patches by one indexed bilinear read per pyramid level present, whatever the
-    number of images. Level lv's pixel i covers level 0's pixels [i s, (i + 1) s), so a level-0
-    coordinate x reads level lv at (x + 0.5) / s - 0.5, where grid_sample (align_corners=False)
-    reads it too; both clamp to the image's edge."""
-    x, y, level = _sample_grid(len(pyramid), centre, radius_px, angle, size)
-    out = torch.empty((len(frame), size, size), dtype=torch.float32, device=centre.device)
-    for lv in torch.unique(level).tolist():
-        rows = torch.nonzero(level == lv).squeeze(1)
+    level = torch.clamp(torch.floor(torch.log2(spacing.clamp(min=1.0))), 0, len(pyramid) - 1).long()
+    out = torch.empty((n, size, size), dtype=torch.float32, device=centre.device)
+    if gather:
+        for lv in torch.unique(level).tolist():
+            rows = torch.nonzero(level == lv).squeeze(1)
+            scale = 2.0**lv
+            out[rows] = _bilinear(pyramid[lv], frame[rows], (x[rows] + 0.5) / scale - 0.5, (y[rows] + 0.5) / scale - 0.5)
+        return out
+    # The loop runs over images, never over pixels.
+    group = frame * len(pyramid) + level
+    for key in torch.unique(group).tolist():
+        rows = torch.nonzero(group == key).squeeze(1)
+        image_index, lv = divmod(int(key), len(pyramid))
+        image = pyramid[lv][image_index]
+        height, width = image.shape
         scale = 2.0**lv
-        out[rows] = _bilinear(pyramid[lv], frame[rows], (x[rows] + 0.5) / scale - 0.5, (y[rows] + 0.5) / scale - 0.5)
+        # grid_sample's align_corners=False maps pixel i's centre to (2 i + 1) / W - 1.
+        gx_norm = (x[rows] + 0.5) / scale / width * 2 - 1
+        gy_norm = (y[rows] + 0.5) / scale / height * 2 - 1
+        grid = torch.stack([gx_norm, gy_norm], dim=-1).reshape(1, -1, size, 2)
+        sampled = F.grid_sample(image[None, None], grid, mode="bilinear", padding_mode="border", align_corners=False)
+        out[rows] = sampled.reshape(len(rows), size, size)
     return out
 
 
@@ -314,14 +295,13 @@ def extract_patches(
     if radius_scale is not None:
         radius_px = radius_px * torch.as_tensor(np.asarray(radius_scale, dtype=np.float32), device=device)
     angle = torch.zeros(len(frame), dtype=torch.float32, device=device)
-    sample = _sample_gather if gather else _sample
     if settings.orient:
         # A first, upright pass measures the orientation; the second cuts the turned patch.
         # (at half resolution: a centroid needs no fine detail)
-        angle = _centroid_angle(sample(pyramid, frame, centre, radius_px, angle, max(8, size // 2)) - 128.0)
+        angle = _centroid_angle(_sample(pyramid, frame, centre, radius_px, angle, max(8, size // 2), gather) - 128.0)
     if extra_angle is not None:
         angle = angle + torch.as_tensor(np.asarray(extra_angle, dtype=np.float32), device=device)
-    return sample(pyramid, frame, centre, radius_px, angle, size)
+    return _sample(pyramid, frame, centre, radius_px, angle, size, gather)
 
 
 def _check_inputs(points: object, gray: object, depth: object, intrinsics: object, T_ref_camera: object) -> None:
