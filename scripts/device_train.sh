@@ -66,7 +66,7 @@ run)
     rm -f "$out/mvdesc-32-$model-gpu.pt.ckpt"
     ;;
 *)
-    sed -n 2,23p "${BASH_SOURCE[0]}" >&2
+    awk 'NR > 1 && /^#/ { print; next } NR > 1 { exit }' "${BASH_SOURCE[0]}" >&2  # the header above
     exit 2
     ;;
 esac
