@@ -61,6 +61,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         help="centroid: each patch turned to its intensity centroid (rotation-invariant); upright: the image's own up "
         "(cameras that do not roll far between scans)",
     )  # fmt: skip
+    parser.add_argument("--blur", type=float, default=d.blur, help="augmentation: blur each view by a Gaussian of sigma U(0, BLUR) patch pixels (0: none)")
     parser.add_argument("--init", default=None, help="an MVDesc weights file of the same model to start from (e.g. to continue a run under new patch settings)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -105,7 +106,7 @@ def run_train(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
             threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
-            init_weights=args.init, points_per_ref=args.points_per_ref,
+            init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur,
         )  # fmt: skip
         train(
             args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius, orient=args.orientation == "centroid"),

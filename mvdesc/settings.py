@@ -34,6 +34,9 @@ class TrainSettings:
     init_tower: str | None = None
     """A TFeat state dict (`features.*` keys, e.g. `tfeat-liberty.params`) whose feature network
     initialises the tower before step 0; only for `tower="tfeat"`. Fusion and Conv7 start random."""
+    blur: float = 0.0
+    """Largest Gaussian blur (sigma, in patch pixels) of a view's augmentation: each view is
+    blurred by sigma ~ U(0, blur), as consecutive RGB-D frames are by camera motion (0: none)."""
     init_weights: str | None = None
     """An MVDesc weights file of the same model spec whose every weight starts the run (a run
     continued under new patch settings; the optimiser and the learning-rate schedule start afresh)."""
@@ -57,5 +60,7 @@ class TrainSettings:
             raise ValueError(f"init_weights: expected a path (str) or None, got {self.init_weights!r}")
         if self.init_weights is not None and self.init_tower is not None:
             raise ValueError("init_weights: give either init_weights or init_tower, not both")
+        if not isinstance(self.blur, (int, float)) or not math.isfinite(self.blur) or not 0 <= self.blur <= 4:
+            raise ValueError(f"blur: expected a sigma in [0, 4] patch pixels, got {self.blur!r}")
         if not 0 < self.validation_fraction < 1:
             raise ValueError(f"validation_fraction: expected a number in (0, 1), got {self.validation_fraction!r}")

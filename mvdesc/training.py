@@ -9,7 +9,8 @@ earlier frames and one from later ones, as between two fragments of a sequence.
 Pairs (`PairSampler`): a batch of B points, half of them drawn as near neighbours in space of the
 other half (0.08-0.3 m apart), each with two disjoint view sets spread in viewing direction, cut
 with augmentation (support radius x U(0.87, 1.15), a turn of N(0, 0.1 rad) after orientation
-normalisation, contrast x U(0.8, 1.2) and brightness +- 20 per view). Positives: the B matching
+normalisation, contrast x U(0.8, 1.2) and brightness +- 20 per view, and with `TrainSettings.blur`
+a Gaussian blur of sigma U(0, blur) patch pixels per view). Positives: the B matching
 pairs. Negatives: for every row and every column of the B x B descriptor distances, the nearest
 non-matching entry (points closer than 6 cm excluded): hard negatives in descriptor space, and,
 through the neighbour half of the batch, near in space.
@@ -119,9 +120,11 @@ class PairSampler:
     """Batches of positive pairs (two disjoint view sets of one point) with augmentation."""
 
     def __init__(
-        self, frames: Frames, tracks: Tracks, spec: ModelSpec, patch_settings: PatchSettings, seed: int, device: str = "cpu"
+        self, frames: Frames, tracks: Tracks, spec: ModelSpec, patch_settings: PatchSettings, seed: int, device: str = "cpu",
+        blur: float = 0.0,
     ) -> None:
         self.tracks = tracks
+        self.blur = blur
         self.spec = spec
         self.patch_settings = patch_settings
         self.focal = float(frames.intrinsics[0, 0])
@@ -178,6 +181,8 @@ class PairSampler:
             contrast = torch.as_tensor(self.rng.uniform(0.8, 1.2, size=(n, 1, 1)), dtype=torch.float32, device=self.device)
             brightness = torch.as_tensor(self.rng.uniform(-20, 20, size=(n, 1, 1)), dtype=torch.float32, device=self.device)
             patches = ((patches - 128) * contrast + 128 + brightness).clamp(0, 255)
+            if self.blur > 0:
+                patches = _blur(patches, self.rng.uniform(0, self.blur, size=n))
         return normalise(patches).reshape(len(rows), frames.shape[1], size, size)
 
     def batch(self, size: int, augment: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -186,6 +191,25 @@ class PairSampler:
         a, b = self._view_sets(rows)
         points = torch.as_tensor(self.tracks.points[rows], dtype=torch.float32, device=self.device)
         return self._cut(rows, a, augment), self._cut(rows, b, augment), points
+
+
+def _blur(patches: torch.Tensor, sigma: NDArray[np.float64]) -> torch.Tensor:
+    """(N, S, S) patches, each blurred by its own Gaussian `sigma[i]` (patch pixels), edges
+    replicated. Sigmas are rounded to steps of 0.25 so that one separable convolution serves
+    each step's patches; under 0.125 a patch is left as it is."""
+    levels = np.round(np.asarray(sigma) * 4) / 4
+    out = patches.clone()
+    for level in np.unique(levels[levels > 0]):
+        rows = torch.as_tensor(np.flatnonzero(levels == level), device=patches.device)
+        radius = int(math.ceil(3 * level))
+        taps = torch.arange(-radius, radius + 1, dtype=torch.float32, device=patches.device)
+        kernel = torch.exp(-0.5 * (taps / float(level)) ** 2)
+        kernel = kernel / kernel.sum()
+        x = patches[rows][:, None]
+        x = F.conv2d(F.pad(x, (radius, radius, 0, 0), mode="replicate"), kernel.view(1, 1, 1, -1))
+        x = F.conv2d(F.pad(x, (0, 0, radius, radius), mode="replicate"), kernel.view(1, 1, -1, 1))
+        out[rows] = x[:, 0]
+    return out
 
 
 def contrastive_loss(
@@ -323,7 +347,7 @@ def train(
     train_tracks, val_tracks = tracks.subset(np.sort(order[num_val:])), tracks.subset(np.sort(order[:num_val]))
     if torch.device(device).type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick its kernels once
-    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device)
+    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device, blur=settings.blur)
     val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1, device)
     val_batches = [val_sampler.batch(min(256, len(val_tracks.points)), augment=False) for _ in range(4)]
     if settings.optimizer == "sgd":

@@ -129,6 +129,24 @@ def test_training_frames_may_skip_frames():
             _frames(bad)
 
 
+def test_blur_augmentation_blurs_each_view_by_its_own_sigma():
+    from mvdesc.settings import TrainSettings
+    from mvdesc.training import _blur
+
+    rng = np.random.default_rng(0)
+    patches = torch.as_tensor(rng.uniform(0, 255, size=(5, 32, 32)), dtype=torch.float32)
+    out = _blur(patches, np.array([0.0, 0.1, 0.5, 1.0, 2.0]))
+    assert torch.equal(out[:2], patches[:2]), "sigmas under 0.125 px leave the view as it is"
+    spread = [float(out[i].std() / patches[i].std()) for i in range(2, 5)]
+    assert spread[0] > spread[1] > spread[2] > 0.1, spread  # more blur, less white-noise contrast
+    assert float((out.mean((1, 2)) - patches.mean((1, 2))).abs().max()) < 2.0, "blur keeps the mean grey"
+    flat = torch.full((2, 32, 32), 77.0)
+    assert float((_blur(flat, np.array([1.0, 3.0])) - 77).abs().max()) < 1e-3, "a flat view stays flat up to its edges"
+    for bad in (-0.5, 5.0, float("nan")):
+        with pytest.raises(ValueError, match="blur: expected"):
+            TrainSettings(blur=bad)
+
+
 def test_training_a_few_steps_lowers_the_loss(tmp_path):
     data = require_data("7scenes-redkitchen")
     from mvdesc.model import ModelSpec
@@ -137,7 +155,7 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
 
     out = tmp_path / "tiny.pt"
     settings = TrainSettings(
-        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2
+        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2, blur=1.0
     )
     # Upright patches of a wider support: the weights carry the patch settings they were trained with.
     patch_settings = PatchSettings(support_radius=0.2, orient=False)
@@ -279,6 +297,8 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "init_tower: no such file" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "b.pt"), "--tower", "light", "--init-tower", str(cloud)]) == 2
     assert "TFeat weights fit only tower='tfeat'" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "c.pt"), "--blur", "-1"]) == 2
+    assert "blur: expected a sigma" in capsys.readouterr().err
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
 
 
