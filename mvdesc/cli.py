@@ -62,6 +62,14 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         "(cameras that do not roll far between scans)",
     )  # fmt: skip
     parser.add_argument("--blur", type=float, default=d.blur, help="augmentation: blur each view by a Gaussian of sigma U(0, BLUR) patch pixels (0: none)")
+    parser.add_argument(
+        "--whiten-pairs", type=int, default=d.whiten_pairs,
+        help="positive training pairs that fit the output's learned whitening when the run ends (0: none)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--whiten-only", action="store_true",
+        help="train nothing: write --out as the --init weights plus a learned whitening fitted on these frames' training tracks",
+    )  # fmt: skip
     parser.add_argument("--init", default=None, help="an MVDesc weights file of the same model to start from (e.g. to continue a run under new patch settings)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -106,8 +114,16 @@ def run_train(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
             threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
-            init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur,
+            init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur, whiten_pairs=args.whiten_pairs,
         )  # fmt: skip
+        if args.whiten_only:
+            if args.init is None or args.resume:
+                print("error: --whiten-only: give the weights to whiten as --init (and no --resume)", file=sys.stderr)
+                return 2
+            from mvdesc.training import whiten_weights
+
+            whiten_weights(args.init, args.data, args.frames, out, settings, device=args.device)
+            return 0
         train(
             args.data, args.frames, out, spec, settings, PatchSettings(support_radius=args.support_radius, orient=args.orientation == "centroid"),
             device=args.device, resume=args.resume, progress=not args.quiet,

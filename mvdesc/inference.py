@@ -4,7 +4,8 @@
 (`mvdesc.patches.multiview_patches`) and runs the network in batches, returning (K, dim) float32
 descriptors and the `ViewSelection` (which frames, how many distinct). Weights files are what
 `mvdesc.training.train` writes: the architecture (`spec`), the patch settings and the training
-record travel with the tensors, so a model is always run with the patches it was trained on.
+record travel with the tensors, so a model is always run with the patches it was trained on, and
+with the learned whitening fitted on its training tracks where the file has one.
 """
 
 from __future__ import annotations
@@ -83,6 +84,17 @@ class Describer:
         self.model.to(device).eval()
         self.device = device
         self.batch = batch
+        # The learned whitening (mvdesc.training.fit_whitening): (mean, projection), or None.
+        self.whitening: tuple[torch.Tensor, torch.Tensor] | None = None
+        if "whitening" in blob:
+            try:
+                mean = torch.as_tensor(blob["whitening"]["mean"], dtype=torch.float32).reshape(self.spec.dim)
+                projection = torch.as_tensor(blob["whitening"]["projection"], dtype=torch.float32).reshape(self.spec.dim, self.spec.dim)
+            except (KeyError, TypeError, RuntimeError) as error:
+                raise ValueError(f"weights: {str(self.path)!r} has a whitening that does not fit a {self.spec.dim}-d model: {error}") from error
+            if not (torch.isfinite(mean).all() and torch.isfinite(projection).all()):
+                raise ValueError(f"weights: {str(self.path)!r} has a whitening with non-finite values")
+            self.whitening = (mean, projection)
 
     @property
     def dim(self) -> int:
@@ -90,9 +102,16 @@ class Describer:
 
     @torch.no_grad()
     def describe_patches(self, patches: torch.Tensor) -> NDArray[np.float32]:
-        """(K, V, S, S) patches in [0, 255] -> (K, dim) descriptors."""
+        """(K, V, S, S) patches in [0, 255] -> (K, dim) unit descriptors (whitened where the weights
+        file has a whitening)."""
         out = [self.model(normalise(chunk).to(self.device)).cpu() for chunk in torch.split(patches, self.batch)]
-        return torch.cat(out).numpy().astype(np.float32) if out else np.zeros((0, self.dim), dtype=np.float32)
+        if not out:
+            return np.zeros((0, self.dim), dtype=np.float32)
+        raw = torch.cat(out)
+        if self.whitening is not None:
+            mean, projection = self.whitening
+            raw = torch.nn.functional.normalize((raw - mean) @ projection.T, dim=1)
+        return raw.numpy().astype(np.float32)
 
     def describe(
         self,

@@ -37,6 +37,9 @@ class TrainSettings:
     blur: float = 0.0
     """Largest Gaussian blur (sigma, in patch pixels) of a view's augmentation: each view is
     blurred by sigma ~ U(0, blur), as consecutive RGB-D frames are by camera motion (0: none)."""
+    whiten_pairs: int = 15360
+    """Positive pairs of the training tracks (no augmentation) whose descriptor differences fit the
+    output's learned whitening when the run ends (Radenovic et al. 2018); 0: none."""
     init_weights: str | None = None
     """An MVDesc weights file of the same model spec whose every weight starts the run (a run
     continued under new patch settings; the optimiser and the learning-rate schedule start afresh)."""
@@ -60,6 +63,8 @@ class TrainSettings:
             raise ValueError(f"init_weights: expected a path (str) or None, got {self.init_weights!r}")
         if self.init_weights is not None and self.init_tower is not None:
             raise ValueError("init_weights: give either init_weights or init_tower, not both")
+        if not isinstance(self.whiten_pairs, int) or isinstance(self.whiten_pairs, bool) or self.whiten_pairs < 0:
+            raise ValueError(f"whiten_pairs: expected an int >= 0, got {self.whiten_pairs!r}")
         if not isinstance(self.blur, (int, float)) or not math.isfinite(self.blur) or not 0 <= self.blur <= 4:
             raise ValueError(f"blur: expected a sigma in [0, 4] patch pixels, got {self.blur!r}")
         if not 0 < self.validation_fraction < 1:

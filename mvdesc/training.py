@@ -17,6 +17,12 @@ through the neighbour half of the batch, near in space.
 
 Loss: the paper's double-margin contrastive loss, margins 0.3 / 0.6, positives and negatives
 weighted equally. Accuracy: a pair is right when its distance is on its side of 0.45.
+
+Whitening (`fit_whitening`, `whiten_weights`): when a run ends, the covariance C of the descriptor
+differences of `whiten_pairs` positive pairs of its training tracks (no augmentation) gives the
+output a learned whitening, x -> normalise(C^-1/2 (x - mean)) (Radenovic et al., TPAMI 2018):
+directions in which a point's views disagree are shrunk, the others stretched. It is stored in the
+weights file and applied by `mvdesc.Describer`; training and the held-out figures use the raw output.
 """
 
 from __future__ import annotations
@@ -41,7 +47,7 @@ from mvdesc.model import MVDesc, ModelSpec, normalise
 from mvdesc.settings import TrainSettings
 from mvdesc.patches import PatchSettings, _pyramid, choose_views, extract_patches, visibility
 
-__all__ = ["TrainSettings", "Tracks", "PairSampler", "build_tracks", "contrastive_loss", "train"]
+__all__ = ["TrainSettings", "Tracks", "PairSampler", "build_tracks", "contrastive_loss", "fit_whitening", "train", "whiten_weights"]
 
 POSITIVE_MARGIN = 0.3
 NEGATIVE_MARGIN = 0.6
@@ -212,6 +218,85 @@ def _blur(patches: torch.Tensor, sigma: NDArray[np.float64]) -> torch.Tensor:
     return out
 
 
+def fit_whitening(model: MVDesc, sampler: PairSampler, pairs: int, device: str = "cpu", batch: int = 256) -> dict[str, Any]:
+    """The learned whitening of `model`'s output from `pairs` positive pairs of `sampler` (no
+    augmentation): `mean` (dim) and `projection` (dim x dim, C^-1/2 of the pairs' difference
+    covariance C, its eigenvalues floored at 1e-6 of the largest so that no direction explodes)."""
+    was_training = model.training
+    model.eval()
+    a_out, b_out = [], []
+    with torch.no_grad():
+        for start in range(0, pairs, batch):
+            a, b, _ = sampler.batch(min(batch, pairs - start), augment=False)
+            a_out.append(model(a.to(device)).double().cpu())
+            b_out.append(model(b.to(device)).double().cpu())
+    model.train(was_training)
+    a_all, b_all = torch.cat(a_out), torch.cat(b_out)
+    if len(a_all) <= a_all.shape[1]:
+        raise ValueError(f"whiten_pairs: {len(a_all)} pairs cannot fit a {a_all.shape[1]}-d whitening; give more than {a_all.shape[1]}")
+    difference = a_all - b_all
+    covariance = torch.cov(difference.T)
+    values, vectors = torch.linalg.eigh(covariance)
+    values = values.clamp(min=1e-6 * float(values.max()))
+    projection = vectors @ torch.diag(values.rsqrt()) @ vectors.T
+    mean = torch.cat([a_all, b_all]).mean(0)
+    return {"mean": mean.float(), "projection": projection.float(), "pairs": len(a_all)}
+
+
+def whiten_weights(
+    weights: str | os.PathLike[str],
+    data: str | os.PathLike[str],
+    frame_ids: range,
+    out: str | os.PathLike[str],
+    settings: TrainSettings = TrainSettings(),
+    *,
+    device: str = "cpu",
+    depth_scale: float = 1000.0,
+    log: Any = None,
+) -> dict[str, Any]:
+    """Fits the learned whitening of an existing weights file on the training tracks of
+    `frame_ids` (the same tracks and split as `train` builds with `settings`) and writes `out`: the
+    same file plus its whitening. Returns the metadata written (also as `OUT.json`)."""
+    from mvdesc.inference import _read_weights, weights_path
+
+    log = log or (lambda message: print(message, file=sys.stderr))
+    if settings.whiten_pairs == 0:
+        raise ValueError("whiten_pairs: 0 pairs fit no whitening")
+    blob = dict(_read_weights(weights_path(weights)))
+    spec = ModelSpec(**blob["spec"])
+    patch_settings = PatchSettings(**blob["patch_settings"])
+    model = MVDesc(**spec.to_dict())
+    model.load_state_dict(blob["state_dict"], strict=True)
+    model.to(device)
+    if settings.threads:
+        torch.set_num_threads(settings.threads)
+    frames = load_frames(data, frame_ids, depth_scale=depth_scale)
+    log(f"frames: {len(frames.frame_ids)} from {data} ({_range_text(frame_ids)})")
+    train_tracks, _ = _split(build_tracks(frames, settings, patch_settings, spec.views, log), settings)
+    whitening = fit_whitening(model, PairSampler(frames, train_tracks, spec, patch_settings, settings.seed + 2, device), settings.whiten_pairs, device)
+    whitening["frames"] = _range_text(frame_ids)
+    blob["whitening"] = whitening
+    metadata = {k: v for k, v in blob.items() if k not in ("state_dict", "whitening")}
+    metadata["whitening"] = _whitening_record(whitening)
+    _atomic_save(blob, Path(out))
+    with open(Path(out).with_name(Path(out).stem + ".json"), "w") as handle:
+        json.dump(metadata, handle, indent=2)
+    log(f"wrote {out}: {weights} with a learned whitening from {whitening['pairs']} positive pairs of frames {whitening['frames']}")
+    return metadata
+
+
+def _whitening_record(whitening: dict[str, Any]) -> dict[str, Any]:
+    """What the JSON beside a weights file says of its whitening (not the matrix)."""
+    return {"pairs": whitening["pairs"], "frames": whitening["frames"]}
+
+
+def _split(tracks: Tracks, settings: TrainSettings) -> tuple[Tracks, Tracks]:
+    """The training and held-out tracks (a seeded split by point)."""
+    order = np.random.default_rng(settings.seed).permutation(len(tracks.points))
+    num_val = max(1, int(settings.validation_fraction * len(order)))
+    return tracks.subset(np.sort(order[num_val:])), tracks.subset(np.sort(order[:num_val]))
+
+
 def contrastive_loss(
     desc_a: torch.Tensor, desc_b: torch.Tensor, points: torch.Tensor
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -341,10 +426,7 @@ def train(
         _init_weights(model, settings.init_weights, log)
     frames = load_frames(data, frame_ids, depth_scale=depth_scale)
     log(f"frames: {len(frames.frame_ids)} from {data} ({_range_text(frame_ids)})")
-    tracks = build_tracks(frames, settings, patch_settings, spec.views, log)
-    order = np.random.default_rng(settings.seed).permutation(len(tracks.points))
-    num_val = max(1, int(settings.validation_fraction * len(order)))
-    train_tracks, val_tracks = tracks.subset(np.sort(order[num_val:])), tracks.subset(np.sort(order[:num_val]))
+    train_tracks, val_tracks = _split(build_tracks(frames, settings, patch_settings, spec.views, log), settings)
     if torch.device(device).type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick its kernels once
     sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device, blur=settings.blur)
@@ -425,8 +507,13 @@ def train(
     final = _validate(model, val_batches, device)
     history.append({"step": step, **smoothed, **final})
     save_checkpoint()
+    whitening = None
+    if settings.whiten_pairs:
+        # Its own sampler (seed + 2): the training sampler's stream stays the checkpoint's.
+        whitening_sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed + 2, device)
+        whitening = {**fit_whitening(model, whitening_sampler, settings.whiten_pairs, device), "frames": _range_text(frame_ids)}
     metadata = _write_weights(out, model, spec, patch_settings, settings, data, frame_ids, step, trained_seconds + time.monotonic() - started,
-                              {**smoothed, **final}, len(train_tracks.points), len(val_tracks.points), device, log)
+                              {**smoothed, **final}, len(train_tracks.points), len(val_tracks.points), device, log, whitening)
     return metadata
 
 
@@ -467,7 +554,7 @@ def _init_weights(model: MVDesc, path: str, log: Any) -> None:
 def _write_weights(
     out: Path, model: MVDesc, spec: ModelSpec, patch_settings: PatchSettings, settings: TrainSettings,
     data: str | os.PathLike[str], frame_ids: range, step: int, seconds: float, final: dict[str, float],
-    num_tracks: int, num_val: int, device: str, log: Any,
+    num_tracks: int, num_val: int, device: str, log: Any, whitening: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     metadata: dict[str, Any] = {
         "format": "mvdesc.weights",
@@ -490,7 +577,11 @@ def _write_weights(
             "finished": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
         },
     }
-    _atomic_save({**metadata, "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}}, out)
+    blob = {**metadata, "state_dict": {k: v.cpu() for k, v in model.state_dict().items()}}
+    if whitening is not None:
+        blob["whitening"] = whitening
+        metadata["whitening"] = _whitening_record(whitening)
+    _atomic_save(blob, out)
     with open(out.with_name(out.stem + ".json"), "w") as handle:
         json.dump(metadata, handle, indent=2)
     log(f"wrote {out} after {step} steps ({seconds / 60:.1f} min): {metadata['training']['final']}")

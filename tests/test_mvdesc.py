@@ -147,6 +147,31 @@ def test_blur_augmentation_blurs_each_view_by_its_own_sigma():
             TrainSettings(blur=bad)
 
 
+def test_learned_whitening_makes_positive_differences_white():
+    # fit_whitening on a known distribution: positives differ along a few directions only, so
+    # their difference covariance is far from isotropic; after the projection it is the identity.
+    from mvdesc.training import fit_whitening
+
+    rng = np.random.default_rng(0)
+    mixing = torch.as_tensor(rng.normal(size=(6, 6)) * [3.0, 1.0, 0.3, 0.1, 0.1, 0.05], dtype=torch.float32)
+
+    class Sampler:
+        def batch(self, size, augment=True):
+            assert augment is False, "the whitening is fitted on plain patches"
+            base = torch.as_tensor(rng.normal(size=(size, 6)), dtype=torch.float32)
+            noise = torch.as_tensor(rng.normal(size=(size, 6)), dtype=torch.float32) @ mixing
+            return base + noise, base - noise, torch.zeros(size, 3)
+
+    whitening = fit_whitening(torch.nn.Identity(), Sampler(), 4000, batch=256)
+    assert whitening["pairs"] == 4000 and whitening["projection"].shape == (6, 6)
+    p = whitening["projection"].double()
+    covariance = (2 * mixing.T @ mixing).double() * 2  # of (a - b) = 2 noise
+    white = p @ covariance @ p.T
+    np.testing.assert_allclose(white.numpy(), np.eye(6), atol=0.15)
+    with pytest.raises(ValueError, match="whiten_pairs: 5 pairs cannot fit"):
+        fit_whitening(torch.nn.Identity(), Sampler(), 5)
+
+
 def test_training_a_few_steps_lowers_the_loss(tmp_path):
     data = require_data("7scenes-redkitchen")
     from mvdesc.model import ModelSpec
@@ -155,7 +180,8 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
 
     out = tmp_path / "tiny.pt"
     settings = TrainSettings(
-        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2, blur=1.0
+        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2, blur=1.0,
+        whiten_pairs=256,
     )
     # Upright patches of a wider support: the weights carry the patch settings they were trained with.
     patch_settings = PatchSettings(support_radius=0.2, orient=False)
@@ -165,6 +191,25 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     losses = [h["loss"] for h in state["history"] if "loss" in h]
     assert losses[-1] < losses[0]
     assert meta["training"]["frames"] == [0, 40] and meta["training"]["frame_step"] == 1 and meta["training"]["steps"] == 24
+    # The run ends with a learned whitening of its output, which the Describer applies.
+    assert meta["whitening"] == {"pairs": 256, "frames": "0:40"}
+    whitened = mvdesc.Describer(out)
+    assert whitened.whitening is not None
+    patches = torch.rand(6, 3, 32, 32) * 255
+    raw = whitened.model(mvdesc.normalise(patches)).detach()
+    mean, projection = whitened.whitening
+    expected = torch.nn.functional.normalize((raw - mean) @ projection.T, dim=1).numpy()
+    np.testing.assert_allclose(whitened.describe_patches(patches), expected, atol=1e-5)
+    # --whiten-only: the same for an existing file, written beside it; the input is left as it was.
+    from rmbp_rs.cli import main
+
+    before = out.read_bytes()
+    again = tmp_path / "again.pt"
+    args = ["train-mvdesc", "--data", str(data), "--frames", "0:40", "--whiten-only", "--whiten-pairs", "128", "--quiet"]
+    assert main([*args, "--init", str(out), "--out", str(again)]) == 0
+    assert out.read_bytes() == before
+    assert mvdesc.Describer(again).whitening is not None and mvdesc.Describer(again).training == whitened.training
+    assert main([*args, "--init", str(out), "--out", str(again)]) == 2, "an existing --out is never overwritten"
     assert out.with_name("tiny.curve.png").is_file()
     # Resuming continues from the checkpoint's step.
     more = train(data, range(0, 40), out, ModelSpec(dim=32), TrainSettings(**{**settings.__dict__, "steps": 30}), resume=True, progress=False, log=lambda m: None)
@@ -226,6 +271,10 @@ def test_shipped_weights_load_and_are_small():
         assert path.stat().st_size <= 10 * 1024 * 1024, name
         describer = mvdesc.Describer(name)
         assert describer.training["frames"] == [0, 600], "shipped weights are trained on 7-Scenes frames 0-599 only"
+    # The default carries its learned whitening (fitted on its training tracks); `-raw` is the same network without.
+    default, raw = mvdesc.Describer(mvdesc.default_weights()), mvdesc.Describer("mvdesc-32-raw")
+    assert default.whitening is not None and raw.whitening is None
+    assert all(torch.equal(v, raw.model.state_dict()[k]) for k, v in default.model.state_dict().items())
 
 
 def test_bad_weights_are_clear_errors(tmp_path):
@@ -299,6 +348,12 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "TFeat weights fit only tower='tfeat'" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "c.pt"), "--blur", "-1"]) == 2
     assert "blur: expected a sigma" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "d.pt"), "--whiten-only"]) == 2
+    assert "--whiten-only: give the weights to whiten as --init" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "e.pt"), "--whiten-only", "--init", str(tmp_path / "none.pt")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "f.pt"), "--whiten-pairs", "-1"]) == 2
+    assert "whiten_pairs: expected an int >= 0" in capsys.readouterr().err
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
 
 

@@ -40,15 +40,20 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # view pooling, same settings) have the budget of `mvdesc-128` and `mvdesc-32-single`, so that every
 # ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is that architecture on TFeat's
 # tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400 of a run
-# with the same settings: against `mvdesc-32-step400`, what the start is worth.
+# with the same settings: against `mvdesc-32-step400`, what the start is worth. `mvdesc-32`,
+# `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry a learned whitening fitted on their
+# training tracks (`mvdesc.training.fit_whitening`); `mvdesc-32-raw` and `mvdesc-32-pool-raw` are
+# the same two networks without it.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),
     "mvdesc-32": ("mvdesc-32",),
+    "mvdesc-32-raw": ("mvdesc-32-raw",),
     "mvdesc-32-centroid": ("mvdesc-32-centroid",),
     "mvdesc-32-r12": ("mvdesc-32-r12",),
     "mvdesc-32-step400": ("mvdesc-32-step400",),
     "mvdesc-128": ("mvdesc-128",),
     "mvdesc-32-pool": ("mvdesc-32-pool",),
+    "mvdesc-32-pool-raw": ("mvdesc-32-pool-raw",),
     "mvdesc-32-pool-r12": ("mvdesc-32-pool-r12",),
     "mvdesc-32-pool-step400": ("mvdesc-32-pool-step400",),
     "mvdesc-32-single": ("mvdesc-32-single",),

@@ -41,11 +41,13 @@ NEGATIVES_PER_POSITIVE = 10
 # method -> shipped weights name, or "tfeat"; 3-D descriptors are listed with a reason.
 HPATCHES_METHODS: dict[str, str] = {
     "mvdesc-32": "mvdesc-32",
+    "mvdesc-32-raw": "mvdesc-32-raw",
     "mvdesc-32-centroid": "mvdesc-32-centroid",
     "mvdesc-32-r12": "mvdesc-32-r12",
     "mvdesc-32-step400": "mvdesc-32-step400",
     "mvdesc-128": "mvdesc-128",
     "mvdesc-32-pool": "mvdesc-32-pool",
+    "mvdesc-32-pool-raw": "mvdesc-32-pool-raw",
     "mvdesc-32-pool-r12": "mvdesc-32-pool-r12",
     "mvdesc-32-pool-step400": "mvdesc-32-pool-step400",
     "mvdesc-32-single": "mvdesc-32-single",
