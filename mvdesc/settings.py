@@ -30,7 +30,8 @@ class TrainSettings:
     max_minutes: float | None = None
     threads: int | None = None
     keep_at: tuple[int, ...] = ()
-    """Steps at which a copy of the weights is kept as `OUT@STEP.pt` (equal-budget comparisons)."""
+    """Steps at which a copy of the weights is kept as `OUT@STEP.pt` (equal-budget comparisons; the
+    network as it is then, without a whitening: `--whiten-only` gives it one)."""
     init_tower: str | None = None
     """A TFeat state dict (`features.*` keys, e.g. `tfeat-liberty.params`) whose feature network
     initialises the tower before step 0; only for `tower="tfeat"`. Fusion and Conv7 start random."""
