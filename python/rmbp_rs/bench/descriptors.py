@@ -41,8 +41,8 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # ablation has a same-budget reference. `mvdesc-32-tfeat-step400` is that architecture on TFeat's
 # tower (per-patch normalisation, tanh), started from TFeat's Liberty weights, at step 400 of a run
 # with the same settings: against `mvdesc-32-step400`, what the start is worth. `mvdesc-32`,
-# `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry a learned whitening fitted on their
-# training tracks (`mvdesc.training.fit_whitening`); `mvdesc-32-raw` and `mvdesc-32-pool-raw` are
+# `mvdesc-32-centroid`, `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry a learned
+# whitening fitted on their training tracks (`mvdesc.training.fit_whitening`); `mvdesc-32-raw` and `mvdesc-32-pool-raw` are
 # the same two networks without it.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),

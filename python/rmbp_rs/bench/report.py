@@ -366,8 +366,8 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "`mvdesc-32-r12`: `mvdesc-32-step400` (its snapshot) and "
         "`mvdesc-32-pool-step400` (a 400-step view-pooling run) have the budget of `mvdesc-128` and `mvdesc-32-single`; "
         "`mvdesc-32-tfeat-step400` is the same architecture on TFeat's tower, started from TFeat's Liberty "
-        "weights, after 400 steps of the same settings. `mvdesc-32`, `mvdesc-32-pool`, `mvdesc-32-single` and "
-        "`mvdesc-128` carry a learned whitening fitted on their own training tracks (frames 0-599); `mvdesc-32-raw` "
+        "weights, after 400 steps of the same settings. `mvdesc-32`, `mvdesc-32-centroid`, `mvdesc-32-pool`, "
+        "`mvdesc-32-single` and `mvdesc-128` carry a learned whitening fitted on their own training tracks (frames 0-599); `mvdesc-32-raw` "
         "and `mvdesc-32-pool-raw` are the same two networks without it; "
         "`mvdesc+fpfh` unites both "
         "descriptors' putative matches before the filter.",
@@ -522,7 +522,7 @@ PROVENANCE = """## What the defaults were tuned on
   step 1000, when its held-out-track accuracy (training frames) had fallen behind the shipped run's at equal
   steps (0.597 against 0.625), before any of its figures on frames 600-999 existed; only its step-400 copy
   is reported, as an equal-budget ablation, and the shipped default did not change.
-  The learned whitening that `mvdesc-32`, `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry is
+  The learned whitening that `mvdesc-32`, `mvdesc-32-centroid`, `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry is
   fitted on their own training tracks (frames 0-599) only; it was adopted after its effect on the same four
   pairs (mean precision 0.336 -> 0.358 for `mvdesc-32`, against 0.344 -> 0.346 for view pooling; learned
   whitening was the one variant kept of four tried there: unsupervised PCA whitening lowered it to 0.329,
