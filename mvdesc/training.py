@@ -264,6 +264,7 @@ def whiten_weights(
         raise ValueError("whiten_pairs: 0 pairs fit no whitening")
     blob = dict(_read_weights(weights_path(weights)))
     spec = ModelSpec(**blob["spec"])
+    _check_whiten_pairs(settings.whiten_pairs, spec.dim)
     patch_settings = PatchSettings(**blob["patch_settings"])
     model = MVDesc(**spec.to_dict())
     model.load_state_dict(blob["state_dict"], strict=True)
@@ -283,6 +284,12 @@ def whiten_weights(
         json.dump(metadata, handle, indent=2)
     log(f"wrote {out}: {weights} with a learned whitening from {whitening['pairs']} positive pairs of frames {whitening['frames']}")
     return metadata
+
+
+def _check_whiten_pairs(pairs: int, dim: int) -> None:
+    """Before any frame is read: a whitening of `dim` outputs needs more than `dim` pairs."""
+    if 0 < pairs <= dim:
+        raise ValueError(f"whiten_pairs: {pairs} pairs cannot fit a {dim}-d whitening; give more than {dim} (or 0 for none)")
 
 
 def _whitening_record(whitening: dict[str, Any]) -> dict[str, Any]:
@@ -418,6 +425,7 @@ def train(
     if settings.threads:
         torch.set_num_threads(settings.threads)
     torch.manual_seed(settings.seed)
+    _check_whiten_pairs(settings.whiten_pairs, spec.dim)
     model = MVDesc(**spec.to_dict()).to(device)
     if settings.init_tower is not None and not resume:
         # Before the frames and tracks (minutes): a wrong --init-tower fails at once.

@@ -277,6 +277,18 @@ def test_shipped_weights_load_and_are_small():
     assert all(torch.equal(v, raw.model.state_dict()[k]) for k, v in default.model.state_dict().items())
 
 
+def test_a_bad_whitening_in_a_weights_file_is_a_clear_error(tmp_path):
+    blob = torch.load(mvdesc.weights_path("mvdesc-32"), weights_only=True)
+    for name, whitening, message in (
+        ("shape.pt", {**blob["whitening"], "projection": torch.eye(5)}, "does not fit a 32-d model"),
+        ("nan.pt", {**blob["whitening"], "mean": torch.full((32,), float("nan"))}, "non-finite"),
+        ("missing.pt", {"mean": blob["whitening"]["mean"]}, "does not fit a 32-d model"),
+    ):
+        torch.save({**blob, "whitening": whitening}, tmp_path / name)
+        with pytest.raises(ValueError, match=message):
+            mvdesc.Describer(tmp_path / name)
+
+
 def test_bad_weights_are_clear_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="neither a file nor a shipped model"):
         mvdesc.Describer("no-such-model")
@@ -354,6 +366,12 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "no such file" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "f.pt"), "--whiten-pairs", "-1"]) == 2
     assert "whiten_pairs: expected an int >= 0" in capsys.readouterr().err
+    # Too few pairs for a 32-d whitening fails before any frame is read (tmp_path holds none).
+    assert main([*base, "--out", str(tmp_path / "g.pt"), "--whiten-pairs", "20"]) == 2
+    assert "whiten_pairs: 20 pairs cannot fit a 32-d whitening" in capsys.readouterr().err
+    shipped = str(mvdesc.weights_path("mvdesc-32-raw"))
+    assert main([*base, "--out", str(tmp_path / "h.pt"), "--whiten-only", "--init", shipped, "--whiten-pairs", "20"]) == 2
+    assert "whiten_pairs: 20 pairs cannot fit" in capsys.readouterr().err
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
 
 
