@@ -524,7 +524,7 @@ PROVENANCE = """## What the defaults were tuned on
   is reported, as an equal-budget ablation, and the shipped default did not change.
   The learned whitening that `mvdesc-32`, `mvdesc-32-centroid`, `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry is
   fitted on their own training tracks (frames 0-599) only; it was adopted after its effect on the same four
-  pairs (mean precision 0.336 -> 0.358 for `mvdesc-32`, against 0.344 -> 0.346 for view pooling; learned
+  pairs (mean precision 0.336 -> 0.359 for `mvdesc-32`, against 0.344 -> 0.346 for view pooling; learned
   whitening was the one variant kept of four tried there: unsupervised PCA whitening lowered it to 0.329,
   and shrinking the eigenvalues' power helped less), and it is applied alike to every variant it is compared with.
 """
