@@ -27,6 +27,7 @@ weights file and applied by `mvdesc.Describer`; training and the held-out figure
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -517,8 +518,10 @@ def train(
     save_checkpoint()
     whitening = None
     if settings.whiten_pairs:
-        # Its own sampler (seed + 2): the training sampler's stream stays the checkpoint's.
-        whitening_sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed + 2, device)
+        # The training sampler's images, with a stream of its own (seed + 2, as `whiten_weights`
+        # uses): the checkpoint's stream stays untouched and the pyramid is not built twice.
+        whitening_sampler = copy.copy(sampler)
+        whitening_sampler.rng = np.random.default_rng(settings.seed + 2)
         whitening = {**fit_whitening(model, whitening_sampler, settings.whiten_pairs, device), "frames": _range_text(frame_ids)}
     metadata = _write_weights(out, model, spec, patch_settings, settings, data, frame_ids, step, trained_seconds + time.monotonic() - started,
                               {**smoothed, **final}, len(train_tracks.points), len(val_tracks.points), device, log, whitening)
