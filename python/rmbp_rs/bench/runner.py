@@ -117,8 +117,10 @@ def plan(
             requires = None if stage in ("putative_matches", "rmbp-filter-cli") else "open3d"
             for size in sizes[stage]:
                 # Under 0.1 s a call at 5k: 21 interleaved pairs cost 2 s, and this machine's speed
-                # scatters (the 5k ratio read 2.13 to 2.50 within an hour at 5 pairs).
-                repeats = 21 if size <= 5000 else (5 if size <= 50000 else 1)
+                # scatters (the 5k ratio read 2.13 to 2.50 within an hour at 5 pairs). At 500k one
+                # call's time scattered by 20-40% between runs (8.1 to 11.9 us per match), which
+                # went straight into the per-match ratio, so three pairs there too (about 30 s).
+                repeats = 21 if size <= 5000 else (5 if size <= 50000 else 3)
                 if stage == "rmbp-filter-cli":
                     # Under a second a pair, and a start-up's timing scatters more than a call's.
                     repeats = 7
