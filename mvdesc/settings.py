@@ -38,6 +38,10 @@ class TrainSettings:
     blur: float = 0.0
     """Largest Gaussian blur (sigma, in patch pixels) of a view's augmentation: each view is
     blurred by sigma ~ U(0, blur), as consecutive RGB-D frames are by camera motion (0: none)."""
+    negative_radius: float = 0.06
+    """Points closer than this (metres) are never each other's negatives, and the spatial
+    neighbours drawn into a batch lie beyond it (and beyond 0.08 m). The harness counts a match
+    right within 0.1 m, and 0.2 m patches of points 6-10 cm apart overlap by most of their area."""
     whiten_pairs: int = 15360
     """Positive pairs of the training tracks (no augmentation) whose descriptor differences fit the
     output's learned whitening when the run ends (Radenovic et al. 2018); 0: none."""
@@ -68,5 +72,7 @@ class TrainSettings:
             raise ValueError(f"whiten_pairs: expected an int >= 0, got {self.whiten_pairs!r}")
         if not isinstance(self.blur, (int, float)) or not math.isfinite(self.blur) or not 0 <= self.blur <= 4:
             raise ValueError(f"blur: expected a sigma in [0, 4] patch pixels, got {self.blur!r}")
+        if not isinstance(self.negative_radius, (int, float)) or not math.isfinite(self.negative_radius) or not 0 < self.negative_radius < 0.3:
+            raise ValueError(f"negative_radius: expected metres in (0, 0.3) (the spatial neighbours reach 0.3 m), got {self.negative_radius!r}")
         if not 0 < self.validation_fraction < 1:
             raise ValueError(f"validation_fraction: expected a number in (0, 1), got {self.validation_fraction!r}")

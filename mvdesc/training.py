@@ -7,12 +7,12 @@ seeing frames hold a full view set, so that a positive pair is two disjoint view
 earlier frames and one from later ones, as between two fragments of a sequence.
 
 Pairs (`PairSampler`): a batch of B points, half of them drawn as near neighbours in space of the
-other half (0.08-0.3 m apart), each with two disjoint view sets spread in viewing direction, cut
+other half (0.08-0.3 m apart, and beyond the negative radius), each with two disjoint view sets spread in viewing direction, cut
 with augmentation (support radius x U(0.87, 1.15), a turn of N(0, 0.1 rad) after orientation
 normalisation, contrast x U(0.8, 1.2) and brightness +- 20 per view, and with `TrainSettings.blur`
 a Gaussian blur of sigma U(0, blur) patch pixels per view). Positives: the B matching
 pairs. Negatives: for every row and every column of the B x B descriptor distances, the nearest
-non-matching entry (points closer than 6 cm excluded): hard negatives in descriptor space, and,
+non-matching entry (points closer than `TrainSettings.negative_radius`, 6 cm by default, excluded): hard negatives in descriptor space, and,
 through the neighbour half of the batch, near in space.
 
 Loss: the paper's double-margin contrastive loss, margins 0.3 / 0.6, positives and negatives
@@ -109,7 +109,7 @@ def build_tracks(
     if len(rows) < 16:
         raise ValueError(f"frames: only {len(rows)} points are seen often enough to train on; use more frames")
     tracks = Tracks(candidates[rows], seen.visible[rows], seen.pixels[rows], seen.depth[rows], seen.rays[rows])
-    tracks.neighbours = _neighbours(tracks.points, 0.08, 0.3)
+    tracks.neighbours = _neighbours(tracks.points, max(0.08, settings.negative_radius), 0.3)
     return tracks
 
 
@@ -306,12 +306,13 @@ def _split(tracks: Tracks, settings: TrainSettings) -> tuple[Tracks, Tracks]:
 
 
 def contrastive_loss(
-    desc_a: torch.Tensor, desc_b: torch.Tensor, points: torch.Tensor
+    desc_a: torch.Tensor, desc_b: torch.Tensor, points: torch.Tensor, negative_radius: float = 0.06
 ) -> tuple[torch.Tensor, dict[str, float]]:
-    """Double-margin contrastive loss on the matching pairs and in-batch hardest negatives."""
+    """Double-margin contrastive loss on the matching pairs and in-batch hardest negatives (of
+    points at least `negative_radius` metres apart)."""
     distances = torch.cdist(desc_a, desc_b)
     positive = distances.diagonal()
-    same_place = torch.cdist(points, points) < 0.06
+    same_place = torch.cdist(points, points) < negative_radius
     masked = distances.masked_fill(same_place, float("inf"))
     negative_row = masked.min(dim=1).values
     negative_col = masked.min(dim=0).values
@@ -331,16 +332,18 @@ def contrastive_loss(
 
 
 @torch.no_grad()
-def _validate(model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], device: str) -> dict[str, float]:
+def _validate(
+    model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], device: str, negative_radius: float = 0.06
+) -> dict[str, float]:
     """Hard-negative accuracy and FPR at 95% recall (random negatives) on fixed held-out batches."""
     model.eval()
     stats: dict[str, list[float]] = {"accuracy": [], "fpr95": []}
     for a, b, points in batches:
         da, db, points = model(a.to(device)).cpu(), model(b.to(device)).cpu(), points.cpu()
-        stats["accuracy"].append(contrastive_loss(da, db, points)[1]["accuracy"])
+        stats["accuracy"].append(contrastive_loss(da, db, points, negative_radius)[1]["accuracy"])
         positive = (da - db).norm(dim=1)
         negative = (da - db.roll(1, dims=0)).norm(dim=1)
-        far = (points - points.roll(1, dims=0)).norm(dim=1) > 0.06
+        far = (points - points.roll(1, dims=0)).norm(dim=1) > negative_radius
         threshold = torch.quantile(positive, 0.95)
         stats["fpr95"].append(float((negative[far] <= threshold).float().mean()))
     model.train()
@@ -486,7 +489,7 @@ def train(
 
     while step < settings.steps and time.monotonic() - started < budget:
         a, b, points = sampler.batch(settings.batch)
-        loss, stats = contrastive_loss(model(a.to(device)), model(b.to(device)), points.to(device))
+        loss, stats = contrastive_loss(model(a.to(device)), model(b.to(device)), points.to(device), settings.negative_radius)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -501,11 +504,11 @@ def train(
         if step in settings.keep_at:
             _write_weights(
                 out.with_name(f"{out.stem}@{step}{out.suffix}"), model, spec, patch_settings, settings, data, frame_ids, step,
-                trained_seconds + time.monotonic() - started, {**smoothed, **_validate(model, val_batches, device)},
+                trained_seconds + time.monotonic() - started, {**smoothed, **_validate(model, val_batches, device, settings.negative_radius)},
                 len(train_tracks.points), len(val_tracks.points), device, log,
             )  # fmt: skip
         if step % settings.checkpoint_every == 0:
-            history.append({"step": step, **smoothed, **_validate(model, val_batches, device)})
+            history.append({"step": step, **smoothed, **_validate(model, val_batches, device, settings.negative_radius)})
             save_checkpoint()
             if not progress:
                 # Without the bar, a line per checkpoint: a remote run's log shows its pace.
@@ -513,7 +516,7 @@ def train(
                 log(f"step {step}: loss {smoothed['loss']:.4f}, held-out accuracy {history[-1]['val_accuracy']:.3f}, {rate:.0f} pairs/s")
     if progress:
         sys.stderr.write("\n")
-    final = _validate(model, val_batches, device)
+    final = _validate(model, val_batches, device, settings.negative_radius)
     history.append({"step": step, **smoothed, **final})
     save_checkpoint()
     whitening = None

@@ -147,6 +147,26 @@ def test_blur_augmentation_blurs_each_view_by_its_own_sigma():
             TrainSettings(blur=bad)
 
 
+def test_negative_radius_keeps_near_points_from_being_negatives():
+    from mvdesc.settings import TrainSettings
+    from mvdesc.training import contrastive_loss
+
+    # Rows 0 and 1 are 8 cm apart and their descriptors near each other; row 2 is far from both.
+    points = torch.tensor([[0.0, 0.0, 0.0], [0.08, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    a = torch.nn.functional.normalize(torch.tensor([[1.0, 0.0], [0.95, 0.3], [0.0, 1.0]]), dim=1)
+    b = a.clone()
+    near_loss, near = contrastive_loss(a, b, points)  # 6 cm: rows 0 and 1 are each other's hardest negatives
+    far_loss, far = contrastive_loss(a, b, points, negative_radius=0.1)
+    assert far["negative_distance"] > near["negative_distance"] + 0.5, (near, far)
+    assert float(far_loss) == 0.0 < float(near_loss), "beyond the 0.6 margin, the far negatives cost nothing"
+    # Every point within the radius of every other: no negatives at all, only the positive term.
+    loss, stats = contrastive_loss(a, b, points * 0.01, negative_radius=0.1)
+    assert float(loss) == 0.0 and np.isnan(stats["negative_distance"])
+    for bad in (0.0, -0.1, 0.3, float("nan"), "0.1"):
+        with pytest.raises(ValueError, match="negative_radius: expected"):
+            TrainSettings(negative_radius=bad)
+
+
 def test_learned_whitening_makes_positive_differences_white():
     # fit_whitening on a known distribution: positives differ along a few directions only, so
     # their difference covariance is far from isotropic; after the projection it is the identity.
@@ -360,6 +380,8 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "TFeat weights fit only tower='tfeat'" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "c.pt"), "--blur", "-1"]) == 2
     assert "blur: expected a sigma" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "c2.pt"), "--negative-radius", "0.5"]) == 2
+    assert "negative_radius: expected metres in (0, 0.3)" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "d.pt"), "--whiten-only"]) == 2
     assert "--whiten-only: give the weights to whiten as --init" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--whiten-only", "--init", str(tmp_path / "none.pt")]) == 2
