@@ -332,18 +332,17 @@ def contrastive_loss(
 
 
 @torch.no_grad()
-def _validate(
-    model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], device: str, negative_radius: float = 0.06
-) -> dict[str, float]:
-    """Hard-negative accuracy and FPR at 95% recall (random negatives) on fixed held-out batches."""
+def _validate(model: MVDesc, batches: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]], device: str) -> dict[str, float]:
+    """Hard-negative accuracy and FPR at 95% recall (random negatives) on fixed held-out batches,
+    always with the default 6 cm negative radius, so that runs with another compare."""
     model.eval()
     stats: dict[str, list[float]] = {"accuracy": [], "fpr95": []}
     for a, b, points in batches:
         da, db, points = model(a.to(device)).cpu(), model(b.to(device)).cpu(), points.cpu()
-        stats["accuracy"].append(contrastive_loss(da, db, points, negative_radius)[1]["accuracy"])
+        stats["accuracy"].append(contrastive_loss(da, db, points)[1]["accuracy"])
         positive = (da - db).norm(dim=1)
         negative = (da - db.roll(1, dims=0)).norm(dim=1)
-        far = (points - points.roll(1, dims=0)).norm(dim=1) > negative_radius
+        far = (points - points.roll(1, dims=0)).norm(dim=1) > 0.06
         threshold = torch.quantile(positive, 0.95)
         stats["fpr95"].append(float((negative[far] <= threshold).float().mean()))
     model.train()
@@ -504,11 +503,11 @@ def train(
         if step in settings.keep_at:
             _write_weights(
                 out.with_name(f"{out.stem}@{step}{out.suffix}"), model, spec, patch_settings, settings, data, frame_ids, step,
-                trained_seconds + time.monotonic() - started, {**smoothed, **_validate(model, val_batches, device, settings.negative_radius)},
+                trained_seconds + time.monotonic() - started, {**smoothed, **_validate(model, val_batches, device)},
                 len(train_tracks.points), len(val_tracks.points), device, log,
             )  # fmt: skip
         if step % settings.checkpoint_every == 0:
-            history.append({"step": step, **smoothed, **_validate(model, val_batches, device, settings.negative_radius)})
+            history.append({"step": step, **smoothed, **_validate(model, val_batches, device)})
             save_checkpoint()
             if not progress:
                 # Without the bar, a line per checkpoint: a remote run's log shows its pace.
@@ -516,7 +515,7 @@ def train(
                 log(f"step {step}: loss {smoothed['loss']:.4f}, held-out accuracy {history[-1]['val_accuracy']:.3f}, {rate:.0f} pairs/s")
     if progress:
         sys.stderr.write("\n")
-    final = _validate(model, val_batches, device, settings.negative_radius)
+    final = _validate(model, val_batches, device)
     history.append({"step": step, **smoothed, **final})
     save_checkpoint()
     whitening = None
