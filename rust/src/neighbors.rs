@@ -977,6 +977,37 @@ mod tests {
     }
 
     #[test]
+    fn deep_tree_queries_are_exact_with_ties_on_box_faces() {
+        // A lattice deep enough for many levels, where countless points lie exactly on split
+        // planes and node boxes at the query's m-th distance: every one of them must be seen
+        // (ties by index), for the tree's own points and for points off it.
+        let mut rng = Rng::new(23);
+        let pts = grid_points(&mut rng, 6000, 24);
+        let sites = Sites::new(&pts);
+        let tree = SiteTree::new(&sites.positions);
+        let mut got = Vec::new();
+        for trial in 0..300 {
+            let (query, exclude) = if trial % 2 == 0 {
+                let a = rng.below(sites.len());
+                (sites.positions[a], a as u32)
+            } else {
+                // Half-lattice offsets put the query on split planes and box faces.
+                let mut c = |side: usize, step: f64| rng.below(2 * side) as f64 * 0.5 * step - 0.5;
+                ([c(24, 1.0), c(24, 1.0), c(24, 0.5)], u32::MAX)
+            };
+            let mut want: Vec<(f64, u32)> = (0..sites.len() as u32)
+                .filter(|&b| b != exclude)
+                .map(|b| (dist2(&query, &sites.positions[b as usize]), b))
+                .collect();
+            want.sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+            for m in [1usize, 7, 16, 40] {
+                tree.nearest_other(&query, exclude, m, &mut got);
+                assert_eq!(got, want[..m], "trial {trial} m {m}");
+            }
+        }
+    }
+
+    #[test]
     fn sites_group_duplicates_in_first_appearance_order() {
         let pts = vec![[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [-0.0, 0.0, 0.0], [2.0, 0.0, 0.0]];
         let s = Sites::new(&pts);
