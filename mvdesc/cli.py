@@ -63,6 +63,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     )  # fmt: skip
     parser.add_argument("--blur", type=float, default=d.blur, help="augmentation: blur each view by a Gaussian of sigma U(0, BLUR) patch pixels (0: none)")
     parser.add_argument(
+        "--pixel-jitter", type=float, default=d.pixel_jitter, metavar="PX",
+        help="augmentation: move each view's patch centre by U(-PX, PX) image pixels in x and y",
+    )  # fmt: skip
+    parser.add_argument(
         "--negative-radius", type=float, default=d.negative_radius,
         help="metres: points closer than this are never each other's negatives (the spatial neighbours lie beyond it)",
     )  # fmt: skip
@@ -118,7 +122,7 @@ def run_train(args: argparse.Namespace) -> int:
             steps=args.steps, batch=args.batch, optimizer=args.optimizer, lr=args.lr, weight_decay=args.weight_decay,
             epoch_steps=args.epoch_steps, checkpoint_every=args.checkpoint_every, max_minutes=args.max_minutes,
             threads=args.threads, seed=args.seed, keep_at=tuple(args.keep_at), init_tower=args.init_tower,
-            init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur, whiten_pairs=args.whiten_pairs,
+            init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur, pixel_jitter=args.pixel_jitter, whiten_pairs=args.whiten_pairs,
             negative_radius=args.negative_radius,
         )  # fmt: skip
         if args.whiten_only:

@@ -38,6 +38,10 @@ class TrainSettings:
     blur: float = 0.0
     """Largest Gaussian blur (sigma, in patch pixels) of a view's augmentation: each view is
     blurred by sigma ~ U(0, blur), as consecutive RGB-D frames are by camera motion (0: none)."""
+    pixel_jitter: float = 1.0
+    """Largest shift (image pixels) of a view's projected point in the augmentation: each view's
+    patch centre moves by U(-J, J) in x and y. With 0.2 m patches at 2 m depth one patch pixel is
+    about 3.7 image pixels (7-Scenes); the harness's keypoints of two fragments lie centimetres apart."""
     negative_radius: float = 0.06
     """Points closer than this (metres) are never each other's negatives, and the spatial
     neighbours drawn into a batch lie beyond it (and beyond 0.08 m). The harness counts a match
@@ -72,6 +76,8 @@ class TrainSettings:
             raise ValueError(f"whiten_pairs: expected an int >= 0, got {self.whiten_pairs!r}")
         if not isinstance(self.blur, (int, float)) or not math.isfinite(self.blur) or not 0 <= self.blur <= 4:
             raise ValueError(f"blur: expected a sigma in [0, 4] patch pixels, got {self.blur!r}")
+        if not isinstance(self.pixel_jitter, (int, float)) or not math.isfinite(self.pixel_jitter) or not 0 <= self.pixel_jitter <= 20:
+            raise ValueError(f"pixel_jitter: expected image pixels in [0, 20], got {self.pixel_jitter!r}")
         if not isinstance(self.negative_radius, (int, float)) or not math.isfinite(self.negative_radius) or not 0 < self.negative_radius < 0.3:
             raise ValueError(f"negative_radius: expected metres in (0, 0.3) (the spatial neighbours reach 0.3 m), got {self.negative_radius!r}")
         if not 0 < self.validation_fraction < 1:

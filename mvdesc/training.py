@@ -8,7 +8,8 @@ earlier frames and one from later ones, as between two fragments of a sequence.
 
 Pairs (`PairSampler`): a batch of B points, half of them drawn as near neighbours in space of the
 other half (0.08-0.3 m apart, and beyond the negative radius), each with two disjoint view sets spread in viewing direction, cut
-with augmentation (support radius x U(0.87, 1.15), a turn of N(0, 0.1 rad) after orientation
+with augmentation (the point's projection moved by U(-J, J) image pixels per view, J =
+`TrainSettings.pixel_jitter`, 1 by default; support radius x U(0.87, 1.15), a turn of N(0, 0.1 rad) after orientation
 normalisation, contrast x U(0.8, 1.2) and brightness +- 20 per view, and with `TrainSettings.blur`
 a Gaussian blur of sigma U(0, blur) patch pixels per view). Positives: the B matching
 pairs. Negatives: for every row and every column of the B x B descriptor distances, the nearest
@@ -128,10 +129,11 @@ class PairSampler:
 
     def __init__(
         self, frames: Frames, tracks: Tracks, spec: ModelSpec, patch_settings: PatchSettings, seed: int, device: str = "cpu",
-        blur: float = 0.0,
+        blur: float = 0.0, pixel_jitter: float = 1.0,
     ) -> None:
         self.tracks = tracks
         self.blur = blur
+        self.pixel_jitter = pixel_jitter
         self.spec = spec
         self.patch_settings = patch_settings
         self.focal = float(frames.intrinsics[0, 0])
@@ -176,7 +178,7 @@ class PairSampler:
         depth = t.depth[point, frame]
         radius_scale = angle = None
         if augment:
-            pixels = pixels + self.rng.uniform(-1, 1, size=pixels.shape).astype(np.float32)
+            pixels = pixels + (self.rng.uniform(-1, 1, size=pixels.shape) * self.pixel_jitter).astype(np.float32)
             radius_scale = self.rng.uniform(0.87, 1.15, size=n).astype(np.float32)
             angle = self.rng.normal(0, 0.1, size=n).astype(np.float32)
         size = self.spec.patch_size
@@ -440,7 +442,7 @@ def train(
     train_tracks, val_tracks = _split(build_tracks(frames, settings, patch_settings, spec.views, log), settings)
     if torch.device(device).type == "cuda":
         torch.backends.cudnn.benchmark = True  # fixed input shapes: let cuDNN pick its kernels once
-    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device, blur=settings.blur)
+    sampler = PairSampler(frames, train_tracks, spec, patch_settings, settings.seed, device, blur=settings.blur, pixel_jitter=settings.pixel_jitter)
     val_sampler = PairSampler(frames, val_tracks, spec, patch_settings, settings.seed + 1, device)
     val_batches = [val_sampler.batch(min(256, len(val_tracks.points)), augment=False) for _ in range(4)]
     if settings.optimizer == "sgd":

@@ -145,6 +145,9 @@ def test_blur_augmentation_blurs_each_view_by_its_own_sigma():
     for bad in (-0.5, 5.0, float("nan")):
         with pytest.raises(ValueError, match="blur: expected"):
             TrainSettings(blur=bad)
+    for bad in (-1.0, 25.0, float("inf")):
+        with pytest.raises(ValueError, match="pixel_jitter: expected"):
+            TrainSettings(pixel_jitter=bad)
 
 
 def test_negative_radius_keeps_near_points_from_being_negatives():
@@ -200,7 +203,7 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
 
     out = tmp_path / "tiny.pt"
     settings = TrainSettings(
-        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2, blur=1.0,
+        steps=24, batch=32, optimizer="adam", lr=2e-3, ref_stride=5, points_per_ref=40, checkpoint_every=12, threads=2, blur=1.0, pixel_jitter=3.0,
         whiten_pairs=256,
     )
     # Upright patches of a wider support: the weights carry the patch settings they were trained with.
@@ -382,6 +385,8 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "blur: expected a sigma" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "c2.pt"), "--negative-radius", "0.5"]) == 2
     assert "negative_radius: expected metres in (0, 0.3)" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "c3.pt"), "--pixel-jitter", "-2"]) == 2
+    assert "pixel_jitter: expected image pixels" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "d.pt"), "--whiten-only"]) == 2
     assert "--whiten-only: give the weights to whiten as --init" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--whiten-only", "--init", str(tmp_path / "none.pt")]) == 2
