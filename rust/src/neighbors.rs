@@ -41,6 +41,7 @@
 //!   unchanged by a permutation, a rigid motion and a uniform scale (up to rounding, which can
 //!   only swap sites whose distances agree to about 1e-15).
 
+use crate::prefetch::prefetch;
 use crate::Point3;
 use rayon::prelude::*;
 
@@ -816,9 +817,11 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
 /// [`far_thresholds`], where an estimated site with a sampled site among its `knn` lists takes
 /// the estimate of the nearest such: `r_l` is 1-Lipschitz (moving a point by `d` moves its
 /// rank-`l` distance by at most `d`), and that neighbour is within the k-NN distance, a small
-/// fraction of `r_l`; only the other sites need a query of the sample. At l = 100 (up to 5k
-/// matches) nearly every site has one (6% of them do not, for q = 16 and k = 16); at l = 500,
-/// only 40% of them do. The estimate keeps its mean (the tests check it) and is exact where claimed.
+/// fraction of `r_l`. At l = 100 (up to 5k matches) nearly every site has one (6% of them do
+/// not, for q = 16 and k = 16); at l = 500, only 40% of them do. Of the others, a few query the
+/// sample (chosen in the canonical order so that each of the rest has one among its k nearest)
+/// and the rest borrow from the nearest of those: at 500k matches 11% of the sites query, not
+/// about 60%. The estimate keeps its mean (the tests check it) and is exact where claimed.
 pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>) -> FarThresholds {
     let s = tree.len();
     if l + 2 > s {
@@ -838,41 +841,66 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
     let canonical = canonical_order(tree, knn);
     let (in_sample, sample_pos) = far_sample(tree.positions, &canonical, l, q, seed);
     let sample_tree = SiteTree::new(&sample_pos);
-    // Each sampled site's own estimate first (when neighbours will borrow it).
-    let sampled_r2: Vec<f64> = match knn {
-        Some(_) => (0..sample_pos.len())
-            .into_par_iter()
-            .with_min_len(64)
-            .map_init(Vec::new, |buf, j| {
-                sample_tree.nearest_keys(&sample_pos[j], j as u32, q, buf);
-                unkey(buf[q - 1]).0
-            })
-            .collect(),
-        None => Vec::new(),
+    // Which sites query the sample themselves. Without k-NN lists, all of them. With lists, the
+    // sampled sites, and then, walking the canonical order, each site that has neither a sampled
+    // site nor an earlier querying site among its k nearest. Every other site borrows the estimate
+    // of a querying neighbour: one hop, so the same 1-Lipschitz bound as borrowing from a sampled
+    // site, but at l = 500 the queries fall from about 60% of the sites to 11% (borrowing a *borrowed*
+    // estimate instead, two hops, failed the accuracy test below). The walk is
+    // sequential, O(S k); the canonical order keeps it free of row order and coordinates.
+    let queries: Vec<bool> = match knn {
+        None => vec![true; s],
+        Some(lists) => {
+            let mut queries: Vec<bool> = in_sample.iter().map(|&pos| pos != u32::MAX).collect();
+            for (i, &a) in canonical.iter().enumerate() {
+                // The canonical order is scattered in space: fetch a later site's list early.
+                if let Some(&ahead) = canonical.get(i + 8) {
+                    if let Some(first) = lists.neighbors.get(ahead as usize * lists.stride) {
+                        prefetch(first);
+                    }
+                }
+                if !queries[a as usize] && !lists.of(a).iter().any(|&b| queries[b as usize]) {
+                    queries[a as usize] = true;
+                }
+            }
+            if crate::profile::profiling() {
+                let n = queries.iter().filter(|&&x| x).count();
+                eprintln!("   far radii: {} of {} sites query the sample ({} sampled)", n, s, sample_pos.len());
+            }
+            queries
+        }
     };
     // Queries in the cloud tree's order (consecutive queries touch the same sample leaves), the
     // answers scattered back to site order.
     let mut by_tree = vec![0.0; s];
     by_tree.par_iter_mut().enumerate().with_min_len(64).for_each_init(Vec::new, |buf, (t, r)| {
         let a = tree.ids[t];
-        if let Some(lists) = knn {
-            let own = in_sample[a as usize];
-            if own != u32::MAX {
-                *r = sampled_r2[own as usize];
-                return;
-            }
-            if let Some(&b) = lists.of(a).iter().find(|&&b| in_sample[b as usize] != u32::MAX) {
-                *r = sampled_r2[in_sample[b as usize] as usize];
-                return;
-            }
+        if queries[a as usize] {
+            sample_tree.nearest_keys(&tree.pts[t], in_sample[a as usize], q, buf);
+            *r = unkey(buf[q - 1]).0;
         }
-        sample_tree.nearest_keys(&tree.pts[t], in_sample[a as usize], q, buf);
-        *r = unkey(buf[q - 1]).0;
     });
-    let mut r2 = vec![0.0; s];
+    let mut own = vec![0.0; s];
     for (&id, &r) in tree.ids.iter().zip(&by_tree) {
-        r2[id as usize] = r;
+        own[id as usize] = r;
     }
+    let r2 = match knn {
+        None => own,
+        // The nearest sampled neighbour where there is one (as before the querying sites were
+        // added), else the nearest querying one; the walk above guarantees one of the two.
+        Some(lists) => (0..s)
+            .into_par_iter()
+            .with_min_len(1024)
+            .map(|a| {
+                if queries[a] {
+                    return own[a];
+                }
+                let row = lists.of(a as u32);
+                let b = row.iter().find(|&&b| in_sample[b as usize] != u32::MAX).or_else(|| row.iter().find(|&&b| queries[b as usize]));
+                own[*b.expect("the walk leaves every site a querying neighbour") as usize]
+            })
+            .collect(),
+    };
     FarThresholds { r2, tie: vec![u32::MAX; s], exact: false, radius_only: true }
 }
 
@@ -1200,9 +1228,11 @@ mod tests {
         assert_eq!(claimed.r2, exact.r2);
         // Estimated: the true rank the estimated radius stands for (count of other sites within
         // it) should be l + 1 on average with relative spread about 1/sqrt(q), whether each
-        // site queries the sample or borrows the estimate of a sampled k-NN neighbour.
+        // site queries the sample or borrows the estimate of a sampled or querying k-NN
+        // neighbour. At l = 499 about 60% of the sites have no sampled neighbour, so most of
+        // those borrow from a querying one.
         let knn = knn_lists(&tree, 16);
-        for (q, near) in [(16usize, false), (32, false), (16, true), (32, true)] {
+        for (l, q, near) in [(l, 16usize, false), (l, 32, false), (l, 16, true), (l, 32, true), (499, 16, true), (499, 32, true)] {
             let method = FarMethod::Sampled { q, exact_below: 0, seed: 9 };
             let est = far_thresholds_near(&tree, l, method, near.then_some(&knn));
             assert!(!est.exact);
@@ -1221,11 +1251,11 @@ mod tests {
             let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
             let var = ratios.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / ratios.len() as f64;
             let sd = var.sqrt();
-            assert!((mean - 1.0).abs() < 0.06, "q {q}: mean rank ratio {mean}");
-            assert!(sd < 1.3 / (q as f64).sqrt(), "q {q}: spread {sd}");
+            assert!((mean - 1.0).abs() < 0.06, "l {l} q {q}: mean rank ratio {mean}");
+            assert!(sd < 1.3 / (q as f64).sqrt(), "l {l} q {q}: spread {sd}");
             // Nearly all estimates within 4 standard deviations.
             let bad = ratios.iter().filter(|&&r| (r - 1.0).abs() > 4.0 / (q as f64).sqrt()).count();
-            assert!(bad * 200 <= ratios.len(), "q {q}: {bad} outliers");
+            assert!(bad * 200 <= ratios.len(), "l {l} q {q}: {bad} outliers");
         }
     }
 
