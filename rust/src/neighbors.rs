@@ -159,9 +159,10 @@ pub fn dist2(a: &Point3, b: &Point3) -> f64 {
 const LEAF: usize = 24;
 const _: () = assert!(LEAF <= 32);
 
-/// One kd-tree node: a leaf (`left == u32::MAX`) over `pts[lo..hi]`, or a split at `split` along
-/// `dim` with children `left` (coordinates <= split) and `right` (coordinates >= split).
+/// One kd-tree node: a leaf (`left == u32::MAX`) over `pts[lo..hi]`, or a split (its plane in
+/// [`Cut`]) with children `left` (coordinates <= split) and `right` (coordinates >= split).
 #[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
 struct Node {
     bmin: [f64; 3],
     bmax: [f64; 3],
@@ -169,8 +170,27 @@ struct Node {
     hi: u32,
     left: u32,
     right: u32,
-    dim: u8,
+}
+
+/// A split node's plane (`SiteTree::cuts`), kept apart from [`Node`] so that a node is one cache
+/// line: searches of the tree's own points read boxes, not planes.
+#[derive(Debug, Clone, Copy, Default)]
+struct Cut {
     split: f64,
+    dim: u8,
+}
+
+/// One leaf's coordinates by axis, lanes past the leaf's points holding copies of its last one, so
+/// that a scan can always read `LEAF` lanes (branch-free distance loop). A leaf's points are then
+/// nine whole cache lines in a row, not three runs in three arrays, and a node one line: `rmbp`
+/// on 5k stress matches took 0.955-0.968 of the time in alternating A/B runs (no change at 500k).
+/// Same lists, bit for bit.
+#[derive(Debug, Clone, Copy)]
+#[repr(C, align(64))]
+struct Block {
+    x: [f64; LEAF],
+    y: [f64; LEAF],
+    z: [f64; LEAF],
 }
 
 /// A kd-tree over a set of distinct positions, answering "the m nearest *other* positions, in
@@ -189,10 +209,12 @@ pub struct SiteTree<'a> {
     pts: Vec<Point3>,
     /// `ids[t]`: the index (into `positions`) of `pts[t]`.
     ids: Vec<u32>,
-    /// The coordinates of `pts` by axis, padded with `LEAF` copies of the last point so that a
-    /// leaf scan can always read `LEAF` lanes (branch-free distance loop).
-    axes: [Vec<f64>; 3],
+    /// `blocks[t / LEAF]`: the coordinates of the leaf starting at tree position `t` (every leaf
+    /// starts at a multiple of `LEAF`).
+    blocks: Vec<Block>,
     nodes: Vec<Node>,
+    /// `cuts[node]`: a split node's plane.
+    cuts: Vec<Cut>,
     /// `parent[node]` (`u32::MAX` for the root).
     parent: Vec<u32>,
     /// `leaf_of[t]`: the leaf holding tree position `t`.
@@ -208,16 +230,18 @@ impl<'a> SiteTree<'a> {
         // positions by id (at 500k those were cache misses).
         let mut work: Vec<(Point3, u32)> = positions.iter().zip(0u32..).map(|(&p, i)| (p, i)).collect();
         let mut nodes = Vec::with_capacity(2 * n / LEAF + 2);
+        let mut cuts = Vec::with_capacity(2 * n / LEAF + 2);
         if n > 0 {
-            build(&mut work, 0, &mut nodes);
+            build(&mut work, 0, &mut nodes, &mut cuts);
         }
         let (pts, ids): (Vec<Point3>, Vec<u32>) = work.into_iter().unzip();
-        let axes = std::array::from_fn(|d| {
-            let mut v: Vec<f64> = pts.iter().map(|p| p[d]).collect();
-            let last = v.last().copied().unwrap_or(0.0);
-            v.extend(std::iter::repeat_n(last, LEAF));
-            v
-        });
+        let blocks = pts
+            .chunks(LEAF)
+            .map(|chunk| {
+                let lane = |l: usize, d: usize| chunk[l.min(chunk.len() - 1)][d];
+                Block { x: std::array::from_fn(|l| lane(l, 0)), y: std::array::from_fn(|l| lane(l, 1)), z: std::array::from_fn(|l| lane(l, 2)) }
+            })
+            .collect();
         let mut parent = vec![u32::MAX; nodes.len()];
         let mut leaf_of = vec![0u32; n];
         for (node, nd) in nodes.iter().enumerate() {
@@ -228,7 +252,7 @@ impl<'a> SiteTree<'a> {
                 parent[nd.right as usize] = node as u32;
             }
         }
-        SiteTree { positions, pts, ids, axes, nodes, parent, leaf_of }
+        SiteTree { positions, pts, ids, blocks, nodes, cuts, parent, leaf_of }
     }
 
     /// Number of positions in the tree.
@@ -264,8 +288,8 @@ impl<'a> SiteTree<'a> {
     fn leaf_at(&self, query: &Point3) -> usize {
         let mut node = 0usize;
         while self.nodes[node].left != u32::MAX {
-            let nd = &self.nodes[node];
-            node = if query[nd.dim as usize] < nd.split { nd.left } else { nd.right } as usize;
+            let (nd, cut) = (&self.nodes[node], &self.cuts[node]);
+            node = if query[cut.dim as usize] < cut.split { nd.left } else { nd.right } as usize;
         }
         node
     }
@@ -383,7 +407,7 @@ impl<'a> SiteTree<'a> {
             return;
         }
         if nd.left == u32::MAX {
-            let (xs, ys, zs) = (&self.axes[0][lo..hi], &self.axes[1][lo..hi], &self.axes[2][lo..hi]);
+            let (xs, ys, zs) = self.leaf_axes(lo);
             let mut c = 0;
             for l in 0..hi - lo {
                 let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
@@ -446,7 +470,7 @@ impl<'a> SiteTree<'a> {
         debug_assert!(best.is_empty());
         let nd = &self.nodes[node];
         let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
-        let (xs, ys, zs) = (&self.axes[0][lo..lo + LEAF], &self.axes[1][lo..lo + LEAF], &self.axes[2][lo..lo + LEAF]);
+        let (xs, ys, zs) = self.leaf_axes(lo);
         let mut keys = [0u128; LEAF];
         let mut count = 0;
         for l in 0..len {
@@ -471,7 +495,7 @@ impl<'a> SiteTree<'a> {
         let (lo, len) = (nd.lo as usize, (nd.hi - nd.lo) as usize);
         // All LEAF lanes at once (the padding makes that safe), in dist2's x, y, z order so the
         // values are bit-identical; then only the leaf's own lanes are offered.
-        let (xs, ys, zs) = (&self.axes[0][lo..lo + LEAF], &self.axes[1][lo..lo + LEAF], &self.axes[2][lo..lo + LEAF]);
+        let (xs, ys, zs) = self.leaf_axes(lo);
         let mut d2 = [0f64; LEAF];
         for l in 0..LEAF {
             let (dx, dy, dz) = (q[0] - xs[l], q[1] - ys[l], q[2] - zs[l]);
@@ -492,6 +516,14 @@ impl<'a> SiteTree<'a> {
                 best.offer(key(d2[l], id));
             }
         }
+    }
+
+    /// The `LEAF` lanes of x, y and z of the leaf starting at tree position `lo`.
+    #[inline]
+    fn leaf_axes(&self, lo: usize) -> (&[f64; LEAF], &[f64; LEAF], &[f64; LEAF]) {
+        debug_assert_eq!(lo % LEAF, 0);
+        let block = &self.blocks[lo / LEAF];
+        (&block.x, &block.y, &block.z)
     }
 
     /// Squared distance from `q` to node's bounding box.
@@ -644,7 +676,7 @@ fn offer(best: &mut Vec<u128>, m: usize, k: u128) {
 
 /// Builds the subtree over `work` (a window of the full (point, id) array starting at `base`);
 /// returns its node index.
-fn build(work: &mut [(Point3, u32)], base: usize, nodes: &mut Vec<Node>) -> u32 {
+fn build(work: &mut [(Point3, u32)], base: usize, nodes: &mut Vec<Node>, cuts: &mut Vec<Cut>) -> u32 {
     let me = nodes.len() as u32;
     let n = work.len();
     // Bounding box.
@@ -656,26 +688,27 @@ fn build(work: &mut [(Point3, u32)], base: usize, nodes: &mut Vec<Node>) -> u32 
             hi[d] = hi[d].max(p[d]);
         }
     }
-    nodes.push(Node { bmin: lo, bmax: hi, lo: base as u32, hi: (base + n) as u32, left: u32::MAX, right: u32::MAX, dim: 0, split: 0.0 });
+    nodes.push(Node { bmin: lo, bmax: hi, lo: base as u32, hi: (base + n) as u32, left: u32::MAX, right: u32::MAX });
+    cuts.push(Cut::default());
     if n <= LEAF {
         return me;
     }
     // Split the widest axis near the median, at a multiple of LEAF: leaves come out full (a
     // median split would stop at LEAF/2..LEAF points, scanning padding lanes and visiting more
-    // nodes).
+    // nodes), and every leaf starts at a multiple of LEAF (`SiteTree::blocks`). For n > LEAF,
+    // mid < n: below 2 LEAF it is LEAF, above it at most n/2 + LEAF - 1.
     let dim = (0..3).max_by(|&a, &b| (hi[a] - lo[a]).total_cmp(&(hi[b] - lo[b]))).unwrap();
     let mid = (n / 2).div_ceil(LEAF) * LEAF;
-    let mid = if mid >= n { n / 2 } else { mid };
+    debug_assert!(mid < n && base % LEAF == 0);
     work.select_nth_unstable_by(mid, |a, b| a.0[dim].total_cmp(&b.0[dim]));
     let split = work[mid].0[dim];
     let (l, r) = work.split_at_mut(mid);
-    let left = build(l, base, nodes);
-    let right = build(r, base + mid, nodes);
+    let left = build(l, base, nodes, cuts);
+    let right = build(r, base + mid, nodes, cuts);
     let nd = &mut nodes[me as usize];
     nd.left = left;
     nd.right = right;
-    nd.dim = dim as u8;
-    nd.split = split;
+    cuts[me as usize] = Cut { split, dim: dim as u8 };
     me
 }
 
