@@ -43,7 +43,9 @@ __all__ = ["DESCRIPTOR_METHODS", "run_descriptor_task"]
 # with the same settings: against `mvdesc-32-step400`, what the start is worth. `mvdesc-32`,
 # `mvdesc-32-centroid`, `mvdesc-32-pool`, `mvdesc-32-single` and `mvdesc-128` carry a learned
 # whitening fitted on their training tracks (`mvdesc.training.fit_whitening`); `mvdesc-32-raw` and `mvdesc-32-pool-raw` are
-# the same two networks without it.
+# the same two networks without it. `mvdesc-32-jitter3` and `mvdesc-32-pool-jitter3` are candidates,
+# not the default: each continued its `-raw` network for the same 1,846 steps with a pixel jitter of
+# 3 (`--pixel-jitter 3`) in place of 1, then was whitened the same way.
 DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "fpfh": ("fpfh",),
     "mvdesc-32": ("mvdesc-32",),
@@ -54,6 +56,8 @@ DESCRIPTOR_METHODS: dict[str, tuple[str, ...]] = {
     "mvdesc-128": ("mvdesc-128",),
     "mvdesc-32-pool": ("mvdesc-32-pool",),
     "mvdesc-32-pool-raw": ("mvdesc-32-pool-raw",),
+    "mvdesc-32-jitter3": ("mvdesc-32-jitter3",),
+    "mvdesc-32-pool-jitter3": ("mvdesc-32-pool-jitter3",),
     "mvdesc-32-pool-r12": ("mvdesc-32-pool-r12",),
     "mvdesc-32-pool-step400": ("mvdesc-32-pool-step400",),
     "mvdesc-32-single": ("mvdesc-32-single",),

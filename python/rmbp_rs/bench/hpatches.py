@@ -48,6 +48,8 @@ HPATCHES_METHODS: dict[str, str] = {
     "mvdesc-128": "mvdesc-128",
     "mvdesc-32-pool": "mvdesc-32-pool",
     "mvdesc-32-pool-raw": "mvdesc-32-pool-raw",
+    "mvdesc-32-jitter3": "mvdesc-32-jitter3",
+    "mvdesc-32-pool-jitter3": "mvdesc-32-pool-jitter3",
     "mvdesc-32-pool-r12": "mvdesc-32-pool-r12",
     "mvdesc-32-pool-step400": "mvdesc-32-pool-step400",
     "mvdesc-32-single": "mvdesc-32-single",

@@ -368,7 +368,9 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "`mvdesc-32-tfeat-step400` is the same architecture on TFeat's tower, started from TFeat's Liberty "
         "weights, after 400 steps of the same settings. `mvdesc-32`, `mvdesc-32-centroid`, `mvdesc-32-pool`, "
         "`mvdesc-32-single` and `mvdesc-128` carry a learned whitening fitted on their own training tracks (frames 0-599); `mvdesc-32-raw` "
-        "and `mvdesc-32-pool-raw` are the same two networks without it; "
+        "and `mvdesc-32-pool-raw` are the same two networks without it; `mvdesc-32-jitter3` and `mvdesc-32-pool-jitter3` "
+        "(candidates, not the default) each continued its `-raw` network for 1,846 steps with a pixel jitter of 3 image "
+        "pixels in place of 1 (`--pixel-jitter 3`), then were whitened the same way; "
         "`mvdesc+fpfh` unites both "
         "descriptors' putative matches before the filter.",
         "",
