@@ -799,6 +799,15 @@ pub fn knn_lists(tree: &SiteTree<'_>, k: usize) -> KnnLists {
     KnnLists { stride: m, neighbors, order: tree.ids.clone(), position, reverse_offsets, reverse }
 }
 
+/// Sites of [`far_thresholds_near`] borrow the estimate of a querying (not only a sampled)
+/// neighbour only where more than this many of them would otherwise query the sample, expected
+/// `S (1 - q / (l + 1))^k`: 320 at 5k matches (l = 100, q = k = 16), 300,000 at 500k (l = 500).
+/// Below it the far step takes a few milliseconds, each such site's own query is the better
+/// estimate, and the estimate is the one of the engine before borrowing, bit for bit. Prompted by
+/// the generated-scene test `test_keeps_true_matches_on_generated_scene` (2,400 matches), whose
+/// inlier recall fell from 0.807 to 0.753 when every round borrowed.
+const BORROW_ABOVE_QUERIES: f64 = 10_000.0;
+
 /// How [`far_thresholds`] computes `r_l`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum FarMethod {
@@ -851,10 +860,11 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
 /// the estimate of the nearest such: `r_l` is 1-Lipschitz (moving a point by `d` moves its
 /// rank-`l` distance by at most `d`), and that neighbour is within the k-NN distance, a small
 /// fraction of `r_l`. At l = 100 (up to 5k matches) nearly every site has one (6% of them do
-/// not, for q = 16 and k = 16); at l = 500, only 40% of them do. Of the others, a few query the
-/// sample (chosen in the canonical order so that each of the rest has one among its k nearest)
-/// and the rest borrow from the nearest of those: at 500k matches 11% of the sites query, not
-/// about 60%. The estimate keeps its mean (the tests check it) and is exact where claimed.
+/// not, for q = 16 and k = 16), and those query the sample; at l = 500, only 40% of them do. Where
+/// more than [`BORROW_ABOVE_QUERIES`] would query, a few of the others query (chosen in the canonical
+/// order so that each of the rest has one among its k nearest) and the rest borrow from the nearest
+/// of those: at 500k matches 11% of the sites query, not about 60%. The estimate keeps its mean
+/// (the tests check it) and is exact where claimed.
 pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>) -> FarThresholds {
     let s = tree.len();
     if l + 2 > s {
@@ -876,14 +886,17 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
     let sample_tree = SiteTree::new(&sample_pos);
     // Which sites query the sample themselves. Without k-NN lists, all of them. With lists, the
     // sampled sites, and then, walking the canonical order, each site that has neither a sampled
-    // site nor an earlier querying site among its k nearest. Every other site borrows the estimate
-    // of a querying neighbour: one hop, so the same 1-Lipschitz bound as borrowing from a sampled
-    // site, but at l = 500 the queries fall from about 60% of the sites to 11% (borrowing a *borrowed*
-    // estimate instead, two hops, failed the accuracy test below). The walk is
-    // sequential, O(S k); the canonical order keeps it free of row order and coordinates.
+    // site nor (where borrowing from querying sites pays, `BORROW_ABOVE_QUERIES`) an earlier querying
+    // site among its k nearest. Every other site borrows the estimate of such a neighbour: one hop,
+    // so the same 1-Lipschitz bound as borrowing from a sampled site, but at l = 500 the queries
+    // fall from about 60% of the sites to 11% (borrowing a *borrowed* estimate instead, two hops,
+    // failed the accuracy test below). The walk is sequential, O(S k); the canonical order keeps it
+    // free of row order and coordinates.
     let queries: Vec<bool> = match knn {
         None => vec![true; s],
         Some(lists) => {
+            let unsampled_share = (1.0 - q as f64 / (l + 1) as f64).powi(lists.stride as i32);
+            let borrow_from_querying = s as f64 * unsampled_share > BORROW_ABOVE_QUERIES;
             let mut queries: Vec<bool> = in_sample.iter().map(|&pos| pos != u32::MAX).collect();
             for (i, &a) in canonical.iter().enumerate() {
                 // The canonical order is scattered in space: fetch a later site's list early.
@@ -892,7 +905,8 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
                         prefetch(first);
                     }
                 }
-                if !queries[a as usize] && !lists.of(a).iter().any(|&b| queries[b as usize]) {
+                let covered = |b: u32| if borrow_from_querying { queries[b as usize] } else { in_sample[b as usize] != u32::MAX };
+                if !queries[a as usize] && !lists.of(a).iter().any(|&b| covered(b)) {
                     queries[a as usize] = true;
                 }
             }
