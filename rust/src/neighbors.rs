@@ -866,6 +866,12 @@ pub fn far_thresholds(tree: &SiteTree<'_>, l: usize, method: FarMethod) -> FarTh
 /// of those: at 500k matches 11% of the sites query, not about 60%. The estimate keeps its mean
 /// (the tests check it) and is exact where claimed.
 pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>) -> FarThresholds {
+    far_thresholds_borrowing(tree, l, method, knn, BORROW_ABOVE_QUERIES)
+}
+
+/// [`far_thresholds_near`] with the count above which sites borrow from querying neighbours as an
+/// argument (the tests force borrowing on clouds too small for the default).
+fn far_thresholds_borrowing(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn: Option<&KnnLists>, borrow_above: f64) -> FarThresholds {
     let s = tree.len();
     if l + 2 > s {
         // rank(a, b) <= S - 2 always, so nothing is ever farther than rank l.
@@ -896,7 +902,7 @@ pub fn far_thresholds_near(tree: &SiteTree<'_>, l: usize, method: FarMethod, knn
         None => vec![true; s],
         Some(lists) => {
             let unsampled_share = (1.0 - q as f64 / (l + 1) as f64).powi(lists.stride as i32);
-            let borrow_from_querying = s as f64 * unsampled_share > BORROW_ABOVE_QUERIES;
+            let borrow_from_querying = s as f64 * unsampled_share > borrow_above;
             let mut queries: Vec<bool> = in_sample.iter().map(|&pos| pos != u32::MAX).collect();
             for (i, &a) in canonical.iter().enumerate() {
                 // The canonical order is scattered in space: fetch a later site's list early.
@@ -1277,17 +1283,26 @@ mod tests {
         // it) should be l + 1 on average with relative spread about 1/sqrt(q), whether each
         // site queries the sample or borrows the estimate of a sampled or querying k-NN
         // neighbour. At l = 499 about 60% of the sites have no sampled neighbour, so most of
-        // those borrow from a querying one.
+        // those borrow from a querying one: borrowing is forced (`borrow_above` 0), since 6,000
+        // sites are below the default's count. With the default, a site either queries or takes a
+        // sampled neighbour's estimate.
         let knn = knn_lists(&tree, 16);
-        for (l, q, near) in [(l, 16usize, false), (l, 32, false), (l, 16, true), (l, 32, true), (499, 16, true), (499, 32, true)] {
+        let cases = [(l, 16usize, false, 0.0), (l, 32, false, 0.0), (l, 16, true, 0.0), (l, 32, true, 0.0), (499, 16, true, 0.0), (499, 32, true, 0.0), (499, 16, true, BORROW_ABOVE_QUERIES)];
+        for (l, q, near, borrow_above) in cases {
             let method = FarMethod::Sampled { q, exact_below: 0, seed: 9 };
-            let est = far_thresholds_near(&tree, l, method, near.then_some(&knn));
+            let est = far_thresholds_borrowing(&tree, l, method, near.then_some(&knn), borrow_above);
             assert!(!est.exact);
             if near {
                 // Sampled sites keep their own estimate; the others borrow or query.
                 let plain = far_thresholds(&tree, l, method);
                 let same = (0..sites.len()).filter(|&a| est.r2[a] == plain.r2[a]).count();
                 assert!(same >= sites.len() * q / (l + 1) - sites.len() / 100, "q {q}: {same} unchanged");
+                if borrow_above > 0.0 {
+                    for a in 0..sites.len() {
+                        let own_or_neighbour = est.r2[a] == plain.r2[a] || knn.of(a as u32).iter().any(|&b| est.r2[a] == plain.r2[b as usize]);
+                        assert!(own_or_neighbour, "site {a}: neither its own query nor a neighbour's");
+                    }
+                }
             }
             let mut ratios = Vec::new();
             for a in (0..sites.len()).step_by(7) {
