@@ -84,9 +84,9 @@ class RMBPConfig:
             far_sample_rank-th nearest sampled point (relative rank error ~ 1/sqrt of it); a
             point with a sampled point among its k-NN lists borrows the estimate of the nearest
             such (r_l is 1-Lipschitz, and that neighbour is far closer than r_l), which saves
-            the query for most points (94% of them up to 5k matches); of the rest, a few
-            chosen in a canonical order query and their k-NN neighbours borrow from them (at
-            500k matches 11% of the points query, not about 60%). The subsample is drawn over
+            the query for most points (94% of them up to 5k matches); where more than 10,000 of
+            the rest would query, a few chosen in a canonical order query and their k-NN
+            neighbours borrow from them (at 500k matches 11% of the points query, not about 60%). The subsample is drawn over
             a canonical order of each cloud's points (by the distances to their two nearest), not
             the row order: a permutation of the matches, a rigid motion and (scale-free mode) a
             uniform scale leave the beliefs unchanged (tests/test_rmbp_properties.py); drawn by
