@@ -74,6 +74,7 @@ def test_filter_default_output_and_refuses_to_overwrite_input(match_file, capsys
         ("abc\n", "first line"),
         ("2\n0 0 0 1 1 1 0.5\n0 0 nan 1 1 1 0.5\n", "non-finite"),
         ("2\n0 0 0 1 1 1 1.5\n1 0 0 1 1 1 0.5\n", "prior.*1.5"),
+        ("2\n0 0 0 1 1 1 0.5\n1 0 0 1 1 1e200 0.5\n", "points_target: 1e200 .*at most 1e150"),
     ],
 )
 def test_filter_bad_files(tmp_path, capsys, content, match):

@@ -241,6 +241,12 @@ def test_bad_arrays_and_paths_are_refused(tmp_path):
     (tmp_path / "cloud.txt").write_text("0 0 0\n")
     with pytest.raises(InvalidInputError, match=r"source: .* is not a point-cloud file"):
         register(tmp_path / "cloud.txt", np.zeros((10, 3)))
+    # A stray point a billion units out (a scanner's "no return"): wider than Open3D's voxel grid
+    # can index at the default voxel size, which Open3D reports as a RuntimeError.
+    stray = np.random.default_rng(0).random((100, 3))
+    stray[7] = [1e9, 0.0, 0.0]
+    with pytest.raises(InvalidInputError, match=r"target: the cloud spans 1e\+09 .*voxel_size = 0.05"):
+        register(np.random.default_rng(1).random((100, 3)), stray)
 
 
 @pytest.mark.parametrize("voxel_size", [0.0, -0.05, float("nan"), float("inf")])

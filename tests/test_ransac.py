@@ -126,6 +126,7 @@ def test_no_consensus_is_reported_not_hidden(rng):
         ({"points_source": np.zeros((10, 2))}, r"points_source.*\(N, 3\)"),
         ({"points_source": np.full((10, 3), np.nan)}, "points_source.*nan"),
         ({"points_source": np.zeros((10, 3), np.int64)}, "points_source.*int64"),
+        ({"points_source": np.full((10, 3), 1e200)}, "points_source: 1e200 .*at most 1e150"),
         ({"max_correspondence_distance": 0.0}, "max_correspondence_distance"),
         ({"max_correspondence_distance": -1.0}, "max_correspondence_distance"),
         ({"max_correspondence_distance": float("nan")}, "max_correspondence_distance"),

@@ -102,6 +102,8 @@ def test_duplicate_points_do_not_cost_recall():
         ((np.zeros((5, 3)), np.zeros((5, 3)), np.full(5, 1.5)), "prior.*1.5"),
         ((np.zeros((5, 3)), np.zeros((5, 3)), np.full(5, np.nan)), "prior.*nan"),
         ((np.zeros((5, 3)), np.zeros((5, 3)), np.full(4, 0.5)), "prior"),
+        # Squared distances would overflow: a filter on infinities kept nothing without a word.
+        ((np.zeros((5, 3)), np.full((5, 3), -1e160)), "points_target: -1e160 .*at most 1e150"),
     ],
 )
 def test_bad_input_names_the_argument(arguments, match):

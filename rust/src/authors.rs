@@ -26,7 +26,7 @@
 //! exactly repeatable.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
-use crate::error::check_finite;
+use crate::error::check_coordinates;
 use crate::graph::MatchGraph;
 use crate::neighbors::{dist2, key, SiteTree};
 use crate::rmbp::RmbpResult;
@@ -189,8 +189,8 @@ pub fn authors_rmbp(
     if points_target.len() != n {
         return Err(EngineError::Shape { name: "points_target", expected: format!("({n}, 3)"), actual: format!("({}, 3)", points_target.len()) });
     }
-    check_finite("points_source", points_source.iter().flatten().copied())?;
-    check_finite("points_target", points_target.iter().flatten().copied())?;
+    check_coordinates("points_source", points_source)?;
+    check_coordinates("points_target", points_target)?;
     if let Some(p) = prior {
         if p.len() != n {
             return Err(EngineError::Shape { name: "prior", expected: format!("({n},)"), actual: format!("({},)", p.len()) });

@@ -1,6 +1,8 @@
 //! The engine's one error type. The binding layer maps every variant to a Python exception that
 //! subclasses `ValueError`, so the message must name the argument and quote the bad value.
 
+use crate::Point3;
+
 /// What went wrong, with the argument's name and the offending value or shape.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum EngineError {
@@ -47,12 +49,42 @@ impl EngineError {
     }
 }
 
-/// Fails with [`EngineError::NonFinite`] at the first NaN or infinity in `values`.
-pub fn check_finite(name: &'static str, values: impl IntoIterator<Item = f64>) -> Result<(), EngineError> {
-    for (index, value) in values.into_iter().enumerate() {
+/// Largest coordinate magnitude the engine takes. Squared distances are f64: beyond about
+/// 3.8e153 (three axes, differences up to twice a coordinate) they overflow to infinity, and a
+/// filter on infinite distances keeps nothing without saying why (points at 1e160 kept 0 of 247
+/// true matches that it keeps at 1). 1e150 leaves room for the sums.
+pub const MAX_COORDINATE: f64 = 1e150;
+
+/// Fails with [`EngineError::NonFinite`] at the first NaN or infinity among the points'
+/// coordinates (flat index), and with [`EngineError::OutOfRange`] at the first of magnitude above
+/// [`MAX_COORDINATE`].
+pub fn check_coordinates(name: &'static str, points: &[Point3]) -> Result<(), EngineError> {
+    for (index, &value) in points.iter().flatten().enumerate() {
         if !value.is_finite() {
             return Err(EngineError::NonFinite { name, index, value });
         }
+        if value.abs() > MAX_COORDINATE {
+            return Err(EngineError::OutOfRange {
+                name,
+                value: format!("{value:e} (flat index {index})"),
+                expected: format!("coordinates of magnitude at most {MAX_COORDINATE:e}, where squared distances stay finite; rescale the points"),
+            });
+        }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn coordinates_must_be_finite_and_not_huge() {
+        assert!(check_coordinates("p", &[[0.0, -MAX_COORDINATE, MAX_COORDINATE]]).is_ok());
+        let nan = check_coordinates("p", &[[0.0, 1.0, 2.0], [3.0, f64::NAN, 0.0]]).unwrap_err();
+        assert!(matches!(nan, EngineError::NonFinite { name: "p", index: 4, .. }), "{nan}");
+        let huge = check_coordinates("points_target", &[[1.0, 2.0, -1e160]]).unwrap_err();
+        let text = huge.to_string();
+        assert!(text.starts_with("points_target: -1e160 (flat index 2) is out of range"), "{text}");
+    }
 }

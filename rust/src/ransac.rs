@@ -311,8 +311,8 @@ fn validate(
             actual: format!("{} points", points_target.len()),
         });
     }
-    crate::error::check_finite("points_source", points_source.iter().flatten().copied())?;
-    crate::error::check_finite("points_target", points_target.iter().flatten().copied())?;
+    crate::error::check_coordinates("points_source", points_source)?;
+    crate::error::check_coordinates("points_target", points_target)?;
     if !(max_correspondence_distance.is_finite() && max_correspondence_distance > 0.0) {
         return Err(out_of_range("max_correspondence_distance", max_correspondence_distance, "a finite number > 0"));
     }

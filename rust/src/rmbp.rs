@@ -8,7 +8,7 @@
 //! the first round.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
-use crate::error::check_finite;
+use crate::error::check_coordinates;
 use crate::graph::{build_graph, GraphParams};
 use crate::neighbors::FarMethod;
 use crate::profile::profiling;
@@ -438,8 +438,8 @@ fn validate(
             actual: format!("({}, 3)", points_target.len()),
         });
     }
-    check_finite("points_source", points_source.iter().flatten().copied())?;
-    check_finite("points_target", points_target.iter().flatten().copied())?;
+    check_coordinates("points_source", points_source)?;
+    check_coordinates("points_target", points_target)?;
     if let Some(p) = prior {
         if p.len() != n {
             return Err(EngineError::Shape { name: "prior", expected: format!("({n},)"), actual: format!("({},)", p.len()) });

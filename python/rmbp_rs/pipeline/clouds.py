@@ -66,8 +66,23 @@ def load_cloud(cloud: CloudLike, *, name: str = "cloud") -> Any:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
 
 
-def downsample(cloud: Any, config: DownsampleConfig = DownsampleConfig()) -> Any:
-    """Voxel-grid downsampling: one point (the centroid) per occupied voxel; a new PointCloud."""
+# Open3D indexes a voxel grid's cells with 32-bit ints per axis and refuses a grid wider than that.
+_MAX_VOXELS_PER_AXIS = 2**31 - 1
+
+
+def downsample(cloud: Any, config: DownsampleConfig = DownsampleConfig(), *, name: str = "cloud") -> Any:
+    """Voxel-grid downsampling: one point (the centroid) per occupied voxel; a new PointCloud.
+
+    A cloud wider than 2^31 - 1 voxels on an axis (e.g. a few stray points a billion units out,
+    as some scanners write for a missing return) is an `InvalidInputError` naming `name` and
+    the extent, instead of Open3D's `RuntimeError`."""
+    if len(cloud.points):
+        extent = float(np.max(cloud.get_max_bound() - cloud.get_min_bound())) + config.voxel_size
+        if config.voxel_size * _MAX_VOXELS_PER_AXIS < extent:
+            raise InvalidInputError(
+                f"{name}: the cloud spans {extent:.6g} on its widest axis, more than 2^31 - 1 voxels of "
+                f"DownsampleConfig.voxel_size = {config.voxel_size:g}; drop far outliers or give a larger voxel_size"
+            )
     return cloud.voxel_down_sample(config.voxel_size)
 
 

@@ -76,8 +76,8 @@ def register(
 
     # 1. Downsample: the voxel grid fixes the scale of every radius below.
     with _timed(timings, "downsample"):
-        down_source = downsample(cloud_source, config.downsample)
-        down_target = downsample(cloud_target, config.downsample)
+        down_source = downsample(cloud_source, config.downsample, name="source")
+        down_target = downsample(cloud_target, config.downsample, name="target")
 
     # 2. Keypoints: rows of the downsampled clouds, or the caller's points.
     with _timed(timings, "keypoints"):
