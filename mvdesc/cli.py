@@ -21,6 +21,20 @@ def _frames(text: str) -> range:
     return range(start, stop, step)
 
 
+# The benchmark's held-out frames (`rmbp bench` evaluates MVDesc on 7-Scenes redkitchen frames
+# 600-999, `rmbp_rs.bench.cases.DEFAULT_DATA`; this package does not import rmbp_rs). Weights
+# trained on them would make every descriptor figure of that benchmark a training-data figure.
+EVALUATION_SEQUENCE, EVALUATION_FRAMES = "7scenes-redkitchen", range(600, 1000)
+
+
+def _evaluation_frames_used(data: str, frames: range) -> range | None:
+    """The benchmark's held-out frames among `frames` of `data`, or None."""
+    if Path(data).resolve().name != EVALUATION_SEQUENCE:
+        return None
+    used = [f for f in frames if f in EVALUATION_FRAMES]
+    return range(used[0], used[-1] + 1) if used else None
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     from mvdesc.settings import TrainSettings
 
@@ -79,6 +93,10 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
         help="train nothing: write --out as the --init weights plus a learned whitening fitted on these frames' training tracks",
     )  # fmt: skip
     parser.add_argument("--init", default=None, help="an MVDesc weights file of the same model to start from (e.g. to continue a run under new patch settings)")
+    parser.add_argument(
+        "--allow-evaluation-frames", action="store_true",
+        help="allow frames 600-999 of 7scenes-redkitchen, which the benchmark holds out for evaluation",
+    )  # fmt: skip
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -99,6 +117,15 @@ def run_train(args: argparse.Namespace) -> int:
             return 2
     if not Path(args.data).is_dir():
         print(f"error: --data: no such folder {args.data!r}", file=sys.stderr)
+        return 2
+    held_out = _evaluation_frames_used(args.data, args.frames)
+    if held_out is not None and not args.allow_evaluation_frames:
+        print(
+            f"error: --frames: frames {held_out.start}-{held_out.stop - 1} of {EVALUATION_SEQUENCE} are the benchmark's held-out "
+            f"frames (`rmbp bench` evaluates MVDesc on {EVALUATION_FRAMES.start}-{EVALUATION_FRAMES.stop - 1}); train on 0:600, "
+            "or pass --allow-evaluation-frames for weights that will not be benchmarked on them",
+            file=sys.stderr,
+        )
         return 2
     out = Path(args.out)
     checkpoint = out.with_name(out.name + ".ckpt")

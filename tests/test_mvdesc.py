@@ -399,6 +399,14 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     shipped = str(mvdesc.weights_path("mvdesc-32-raw"))
     assert main([*base, "--out", str(tmp_path / "h.pt"), "--whiten-only", "--init", shipped, "--whiten-pairs", "20"]) == 2
     assert "whiten_pairs: 20 pairs cannot fit" in capsys.readouterr().err
+    # The benchmark's held-out frames (600-999 of 7scenes-redkitchen) are refused without the flag
+    # (an empty folder of that name: the refusal comes before any frame is read).
+    held_out = tmp_path / "7scenes-redkitchen"
+    held_out.mkdir()
+    assert main(["train-mvdesc", "--data", str(held_out), "--frames", "500:700", "--out", str(tmp_path / "i.pt"), "--quiet"]) == 2
+    assert "frames 600-699 of 7scenes-redkitchen are the benchmark's held-out frames" in capsys.readouterr().err
+    main(["train-mvdesc", "--data", str(held_out), "--frames", "500:700", "--out", str(tmp_path / "j.pt"), "--quiet", "--allow-evaluation-frames"])
+    assert "held-out frames" not in capsys.readouterr().err  # past the guard (then no frames to read)
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
 
 
