@@ -341,6 +341,34 @@ def test_mvdesc_registers_7scenes_fragments_and_unites_with_fpfh():
     assert results["mvdesc+fpfh"].num_putative > results["mvdesc"].num_putative
 
 
+def test_unseen_keypoints_take_part_in_no_mutual_match():
+    # A keypoint no frame sees has no MVDesc descriptor; its stand-in must match nothing. Drawn
+    # from one seeded stream on both sides, the k-th unseen keypoints of the two clouds once got
+    # the same stand-in, a mutual match at distance 0 (152 wrong matches of 1,014 on this pair).
+    data = require_data("7scenes-redkitchen")
+    from rmbp_rs import InvalidInputError
+    from rmbp_rs._engine import putative_matches
+    from rmbp_rs.fragments import build_fragment
+    from rmbp_rs.pipeline.multiview import describe_fragment
+
+    described = {}
+    for side, frames in (("source", (650, 700)), ("target", (600, 650))):
+        fragment = build_fragment(data, frames)
+        keypoints = fragment.points[:: max(1, len(fragment.points) // 1500)]
+        behind = keypoints[:60] + [0.0, 0.0, 30.0]  # 30 m out: inside no image
+        descriptors, views = describe_fragment(fragment, np.vstack([keypoints, behind]), weights="mvdesc-32", side=side)
+        assert (views[-60:] == 0).all() and np.count_nonzero(views == 0) >= 60
+        described[side] = descriptors, views
+    (desc_source, views_source), (desc_target, views_target) = described["source"], described["target"]
+    matches = putative_matches(desc_source, desc_target, mutual=True)
+    assert len(matches) > 100
+    assert (views_source[matches.pairs[:, 0]] > 0).all() and (views_target[matches.pairs[:, 1]] > 0).all()
+    with pytest.raises(InvalidInputError, match="side: expected 'source' or 'target'"):
+        describe_fragment(fragment, keypoints, weights="mvdesc-32", side="cloud")
+    with pytest.raises(InvalidInputError, match="none of the 60 keypoints is seen"):
+        describe_fragment(fragment, behind, weights="mvdesc-32", side="target")
+
+
 def test_mvdesc_on_a_bare_cloud_is_a_clear_error():
     from rmbp_rs import InvalidInputError
     from rmbp_rs.pipeline import DescriptorConfig, RegistrationConfig, register

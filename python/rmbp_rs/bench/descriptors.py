@@ -90,7 +90,7 @@ def _describe(
         with np.load(path) as cached:
             return cached["descriptors"], float(cached["seconds"]), cached["views"]
     from rmbp_rs.bench.cases import _fragment
-    from rmbp_rs.pipeline.multiview import describe_fragment
+    from rmbp_rs.pipeline.multiview import describe_fragment, stand_in_for_unseen
 
     fragment = _fragment(Path(spec.folder), index, None)
     start = time.perf_counter()
@@ -102,8 +102,11 @@ def _describe(
         frames = load_frames(fragment.sequence_dir, list(fragment.frame_ids), depth_scale=float(fragment.depth_scale))
         desc, selection = describer.describe(keypoints, frames.gray, frames.depth, np.asarray(fragment.intrinsics), np.asarray(fragment.T_first_camera))
         views = selection.num_distinct
+        # The keypoints no frame sees get MVDesc's stand-in, so that every image descriptor
+        # leaves them out of its matches alike.
+        desc = stand_in_for_unseen(desc, views, side=side, name=side)
     else:
-        desc, views = describe_fragment(fragment, keypoints, weights=name, name=side)
+        desc, views = describe_fragment(fragment, keypoints, weights=name, side=side)
     seconds = time.perf_counter() - start
     path.parent.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
