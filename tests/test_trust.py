@@ -165,7 +165,8 @@ def test_filter_rigid_tolerance_and_scale_free(tmp_path, capsys):
     write_match_file(path, p, q, np.full(len(p), 0.5))
     assert main(["filter", str(path), "-o", str(tmp_path / "a.txt"), "--rigid-tolerance", "0.075", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["rigid_distance"] == 0.075
+    # The JSON names the test in effect: the absolute one, with the relative one off.
+    assert summary["rigid_distance"] == 0.075 and summary["rigid_tolerance"] is None
     expected = rmbp_rs.rmbp(p, q, np.full(len(p), 0.5), config=RMBPConfig(rigid_distance=0.075))
     assert summary["num_kept"] == int(expected.inliers.sum())
     assert main(["filter", str(path), "-o", str(tmp_path / "b.txt"), "--scale-free", "--json"]) == 0
@@ -374,3 +375,26 @@ def test_pipeline_filter_keeps_the_unit_free_consensus_of_a_scale_free_config():
     expected = rmbp_rs.rmbp(p, q, config=RMBPConfig.scale_free()).inliers
     np.testing.assert_array_equal(kept, expected)
     assert match_quality(kept, is_true).inlier_recall > 0.9
+
+
+def test_the_planarity_test_does_not_depend_on_which_cloud_is_the_source():
+    # 7-Scenes 650->900 as bare clouds (13% overlap, no views, so no free-space test): RANSAC's
+    # pose is 177 degrees off and its support, each source keypoint's nearest target descriptor,
+    # gathers a few stray matches off the floor it lays onto a floor (4 cm thick); read from the
+    # target (each target keypoint's nearest source descriptor) the same pose rests on one plane
+    # (under 1 cm). Both directions must come back not converged, for the same reason.
+    from conftest import require_data
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth
+    from rmbp_rs.pipeline import register
+    from rmbp_rs.stress import pose_errors
+
+    data = require_data("7scenes-redkitchen")
+    first, second = build_fragment(data, (650, 700)), build_fragment(data, (900, 950))
+    voxel = rmbp_rs.RegistrationConfig().downsample.voxel_size
+    for source, target in ((first, second), (second, first)):
+        result = register(np.asarray(source.points), np.asarray(target.points))
+        rotation, _ = pose_errors(result.T_target_source, fragment_ground_truth(target, source))
+        assert rotation > 90, rotation  # the wrong pose, found both ways
+        each = (result.parameters["support_thickness_source_to_target"], result.parameters["support_thickness_target_to_source"])
+        assert max(each) > 0.5 * voxel > min(each) == result.parameters["support_thickness"], each
+        assert not result.converged and "lie on one plane" in result.reason, result.reason

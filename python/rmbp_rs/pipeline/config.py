@@ -308,9 +308,13 @@ class SolveConfig:
             ambiguous (every runner-up of the tuning rooms had 1.0-1.4x the chosen support; 0.85,
             the earlier value, also caught a right pose whose rival had 0.91x).
         min_thickness_factor: the verdict's planarity test: the result is `converged` only when
-            the source keypoints of the matches that support the chosen pose extend out of their
+            the keypoints of the matches that support the chosen pose extend out of their
             best-fitting plane by at least this many voxel sizes (the standard deviation along
-            their covariance's smallest axis, `RegistrationResult.parameters["support_thickness"]`);
+            their covariance's smallest axis, `RegistrationResult.parameters["support_thickness"]`),
+            read both ways: the support among each source keypoint's nearest target descriptor and
+            among each target keypoint's nearest source descriptor, the thinner of the two counting
+            (`"support_thickness_source_to_target"`, `"support_thickness_target_to_source"`), so
+            that the verdict does not depend on which cloud is the source;
             otherwise `converged=False` with the thickness in the reason. Why: matches on one
             plane (a floor, a wall, a table top) look alike to any local descriptor, so a pose
             that lays the plane onto a plane of the other scan collects support by coincidence,

@@ -126,6 +126,10 @@ def register(
             if on_nearest and config.mutual
             else matches
         )
+        # The same consensus set seen from the target (each target keypoint's nearest source
+        # descriptor, rows [target, source]): the verdict's planarity test reads the support of
+        # both, so that it does not depend on which cloud is called the source.
+        nearest_reverse = unite_matches([match(t, s, config.match, mutual=False) for s, t in pairs_of_sets]) if on_nearest else None
 
     parameters: dict[str, Any] = {
         "voxel_size": voxel,
@@ -188,6 +192,7 @@ def register(
     distance = config.solve_distance
     margin: float | None = None
     T_runner_up: NDArray[np.float64] | None = None
+    support_reverse: NDArray[np.float64] | None = None
     with _timed(timings, "solve"):
         weights = None
         if config.filter.sampling_weights and filtered.belief is not None:
@@ -258,6 +263,12 @@ def register(
                 hypothesis_fitness=hypothesis_fitness,
             )
             support_source = pool_source[residual_pool < distance]
+            if nearest_reverse is not None:
+                reverse = nearest_reverse.pairs
+                residual_reverse = np.linalg.norm(
+                    keypoints_source[reverse[:, 1]] @ T_chosen[:3, :3].T + T_chosen[:3, 3] - keypoints_target[reverse[:, 0]], axis=1
+                )
+                support_reverse = keypoints_target[reverse[residual_reverse < distance, 0]]
             parameters["num_consensus_candidates"] = len(pool)
             parameters["num_hypotheses"] = len(every.hypotheses)
         else:
@@ -299,12 +310,23 @@ def register(
             f"{solved.num_inliers} of {pool_size} {pool_name} matches agree with the best transform "
             f"(within {config.solve_distance:g}), fewer than min_inliers = {min_inliers}"
         )
-    thickness = _thickness(support_source)
+    # Either direction's support may be the planar one: the consensus set is each source
+    # keypoint's nearest target descriptor, which is not the same set read the other way, and a
+    # wrong pose that lays a floor onto a floor can gather a few stray matches off the plane on
+    # one side only (7scenes-redkitchen 650->900: 3.97 cm thick forward, 0.59 cm backward).
+    thickness, support_size = _thickness(support_source), len(support_source)
+    parameters["support_thickness_source_to_target"] = thickness
+    if support_reverse is not None:
+        thickness_reverse = _thickness(support_reverse)
+        parameters["support_thickness_target_to_source"] = thickness_reverse
+        parameters["num_support_target_to_source"] = len(support_reverse)
+        if thickness_reverse < thickness:
+            thickness, support_size = thickness_reverse, len(support_reverse)
     parameters["support_thickness"] = thickness
     if converged and solve_config.min_thickness_factor is not None and thickness < solve_config.min_thickness_factor * voxel:
         converged = False
         reason = (
-            f"the {len(support_source)} matches that agree with the best pose lie on one plane: they extend "
+            f"the {support_size} matches that agree with the best pose lie on one plane: they extend "
             f"{thickness:.4g} out of it, less than min_thickness_factor x voxel = "
             f"{solve_config.min_thickness_factor:g} x {voxel:g}; a planar support does not fix the pose"
         )

@@ -108,7 +108,9 @@ class RegistrationResult:
         timings: seconds per stage, in pipeline order, plus `"total"`.
         parameters: the derived values the run used (voxel size, distances, radii, counts), and
             the verdict's figures: `"support_thickness"` (how far the supporting matches extend
-            out of their best-fitting plane, `SolveConfig.min_thickness_factor`),
+            out of their best-fitting plane, the thinner of the two directions'
+            `"support_thickness_source_to_target"` and `"support_thickness_target_to_source"`;
+            `SolveConfig.min_thickness_factor`),
             `"chosen_keypoint_fitness"`, `"runner_up_keypoint_fitness"`, and for inputs with RGB-D
             views `"free_space_violation"` (the share of each cloud's projections into the
             other's depth frames that lies in space the camera saw empty, the larger direction;
