@@ -355,7 +355,11 @@ def load_fragment(path: str | os.PathLike[str]) -> Fragment:
     ply_path = manifest_path.parent / ply_name
     if not ply_path.is_file():
         raise InvalidInputError(f"path: fragment point cloud {str(ply_path)!r} is missing (named by {str(manifest_path)!r})")
-    # A corrupt PLY reads as an empty cloud plus a warning; the point-count check below catches it.
+    # A truncated PLY reads with its missing points as zeros: the header check names it; other
+    # corruption is caught by the point count and the digest below.
+    from rmbp_rs._cloud_files import check_cloud_file
+
+    check_cloud_file(ply_path, "path", format="ply")
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         cloud = o3d.io.read_point_cloud(str(ply_path), format="ply")
     points = np.asarray(cloud.points, dtype=np.float64)

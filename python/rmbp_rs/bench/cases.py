@@ -121,6 +121,9 @@ def _fragment(folder: Path, first: int, cache_dir: Path | None) -> Any:
 def _read_cloud(path: Path) -> NDArray[np.float64]:
     import open3d as o3d
 
+    from rmbp_rs._cloud_files import check_cloud_file
+
+    check_cloud_file(path, "--data")
     points = np.asarray(o3d.io.read_point_cloud(str(path)).points, dtype=np.float64)
     if len(points) == 0:
         raise InvalidInputError(f"--data: {str(path)!r} holds no points (empty or unreadable)")

@@ -9,6 +9,7 @@ from typing import Any, Union
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from rmbp_rs._cloud_files import check_cloud_file
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._validate import as_float_matrix
 from rmbp_rs.pipeline.config import DownsampleConfig, KeypointConfig
@@ -28,7 +29,9 @@ def load_cloud(cloud: CloudLike, *, name: str = "cloud") -> Any:
 
     Accepts a path (`.ply`, `.pcd`, `.xyz`, `.pts`, read by `open3d.io.read_point_cloud`), an
     (N, 3) float array, a PointCloud (used as is, never modified), or any object with a `.points`
-    (N, 3) attribute. Errors name `name` and the path or shape.
+    (N, 3) attribute. Errors name `name` and the path or shape. A file is first checked against
+    its own header: a truncated file, a malformed header or a data line that is not numbers is an
+    `InvalidInputError` saying what is wrong (`rmbp_rs._cloud_files.check_cloud_file`).
     """
     import open3d as o3d
 
@@ -45,10 +48,19 @@ def load_cloud(cloud: CloudLike, *, name: str = "cloud") -> Any:
             raise InvalidInputError(
                 f"{name}: {str(path)!r} is not a point-cloud file (expected one of {', '.join(POINT_CLOUD_SUFFIXES)})"
             )
+        # Open3D reads a truncated or malformed file without an error (missing points as zeros or
+        # uninitialised memory, bad lines dropped): the file is checked first, sizes against its header.
+        declared = check_cloud_file(path, name)
         loaded = o3d.io.read_point_cloud(path)
-        if len(loaded.points) == 0:
+        points = np.asarray(loaded.points)
+        if len(points) == 0:
             raise InvalidInputError(f"{name}: {str(path)!r} holds no points (empty or unreadable)")
-        as_float_matrix(name, np.asarray(loaded.points), dtype=np.float64, columns=3)
+        if len(points) != declared:
+            raise InvalidInputError(
+                f"{name}: Open3D read {len(points):,} points from {str(path)!r}, the file declares {declared:,}"
+            )
+        _check_finite_points(name, path, points)
+        as_float_matrix(name, points, dtype=np.float64, columns=3)
         return loaded
     if isinstance(cloud, o3d.geometry.PointCloud):
         points = np.asarray(cloud.points)
@@ -64,6 +76,16 @@ def load_cloud(cloud: CloudLike, *, name: str = "cloud") -> Any:
     if not points.flags.writeable:
         points = points.copy()
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+def _check_finite_points(name: str, path: Path, points: NDArray[np.float64]) -> None:
+    finite = np.isfinite(points).all(axis=1)
+    if not finite.all():
+        first = int(np.argmin(finite))
+        raise InvalidInputError(
+            f"{name}: {str(path)!r} holds {int((~finite).sum()):,} points with a non-finite coordinate, the first "
+            f"point {first} = {points[first].tolist()} (drop them, e.g. with PointCloud.remove_non_finite_points)"
+        )
 
 
 # Open3D indexes a voxel grid's cells with 32-bit ints per axis and refuses a grid wider than that.
