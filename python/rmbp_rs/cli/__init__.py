@@ -11,11 +11,14 @@
 
 One module per command, parsing and printing only: `demo.py`, `filter.py`, `register.py`,
 `fragments.py`, `train.py` here, `rmbp bench` in `rmbp_rs.bench.cli`. Each adds its sub-parser with
-`add_<command>_command` and sets the handler `main` calls.
+`add_<command>_command` and sets the handler `main` calls. Output paths are checked before any
+work (`_outputs.py`). Exit status: the handler's, 2 bad input, 3 an engine failure, 141 standard
+output closed early (`EXIT_BROKEN_PIPE`).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from importlib import import_module
 
@@ -27,6 +30,11 @@ if TYPE_CHECKING:
     from typing import Any, Callable, Sequence
 
 __all__ = ["main"]
+
+# The exit status after the reader of standard output went away (`rmbp register ... | head`):
+# 128 + SIGPIPE, what a shell reports for a command that a closed pipe ended. Not 1, which
+# `rmbp register` and `rmbp demo` use for "the evidence was too weak".
+EXIT_BROKEN_PIPE = 141
 
 
 def _adder(module: str, function: str) -> Callable[[Any], Any]:
@@ -58,13 +66,34 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser(argv[0] if argv and argv[0] in _COMMANDS else None).parse_args(argv)
     args.argv = argv
     try:
-        return int(args.handler(args))
+        status = int(args.handler(args))
+        # Flushed here rather than at exit, so that a reader that has gone raises
+        # BrokenPipeError inside this `try` (Python docs, signal module, "Note on SIGPIPE").
+        sys.stdout.flush()
+        return status
+    except BrokenPipeError:
+        _discard_stdout()
+        return EXIT_BROKEN_PIPE
     except InvalidInputError as exc:
         print(f"rmbp {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except EngineFailure as exc:
         print(f"rmbp {args.command}: {exc}", file=sys.stderr)
         return 3
+
+
+def _discard_stdout() -> None:
+    """Points standard output's descriptor at /dev/null, so that the flush at interpreter exit
+    does not raise a second BrokenPipeError (and a traceback) on the closed pipe."""
+    try:
+        descriptor = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):
+        return  # not a real file (a test's capture): nothing is flushed to a pipe at exit
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, descriptor)
+    finally:
+        os.close(devnull)
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ answers as usual.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -21,6 +22,7 @@ from rmbp_rs import TYPE_CHECKING, _core
 from rmbp_rs._checks import check_float
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._files import write_atomically
+from rmbp_rs.cli._outputs import STDOUT, check_output_files
 
 if TYPE_CHECKING:
     import argparse
@@ -96,7 +98,7 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
     """Adds `rmbp filter ...` to an argparse sub-parser collection."""
     filt: argparse.ArgumentParser = subparsers.add_parser("filter", help="filter a match file with RMBP")
     filt.add_argument("match_file", help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
-    filt.add_argument("-o", "--output", default=None, help="where to write the kept matches ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
+    filt.add_argument("-o", "--output", default=None, help="where to write the kept matches, in an existing folder ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
     filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
     filt.add_argument(
         "--rigid-tolerance",
@@ -133,16 +135,21 @@ def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
 
 def _filter(args: argparse.Namespace) -> int:
     options = _options(args)
+    match_file = str(args.match_file)
+    output = args.output if args.output is not None else f"{match_file}.rmbp.txt"
+    # The input first, in the engine's words: a missing file says so, not that its default
+    # output's folder is missing.
+    if not os.path.exists(match_file):
+        raise InvalidInputError(f"match_file: no such file {match_file!r}")
+    check_output_files([("-o/--output", output)], [("match_file", match_file)], stdout=("-o/--output",))
     start = time.perf_counter()
     kept_text, num_matches, num_kept, iterations, converged, num_compatible, num_incompatible, lambda_, similarity = (
         _core.filter_match_file(str(args.match_file), repr(str(args.match_file)), options)
     )
     seconds = time.perf_counter() - start
-    if args.output == "-":
+    if output == STDOUT:
         sys.stdout.write(kept_text)
-        output = "-"
     else:
-        output = args.output if args.output is not None else f"{args.match_file}.rmbp.txt"
         write_atomically(output, kept_text, protect=(args.match_file,))
     summary = {
         "match_file": str(args.match_file),
@@ -201,8 +208,12 @@ def _options(args: argparse.Namespace) -> dict[str, object]:
         check_float("RMBPConfig", "belief_threshold", args.belief_threshold, low=0.0, high=1.0)
         options["belief_threshold"] = args.belief_threshold
     if args.rigid_tolerance is not None:
-        check_float("RMBPConfig", "rigid_distance", args.rigid_tolerance, low=0.0, low_open=True)
-        options["rigid_distance"] = args.rigid_tolerance
+        try:
+            check_float("RMBPConfig", "rigid_distance", args.rigid_tolerance, low=0.0, low_open=True)
+        except InvalidInputError as error:
+            raise InvalidInputError(f"--rigid-tolerance (RMBPConfig.rigid_distance): {str(error).split(': ', 1)[-1]}") from None
+        # The absolute test replaces the relative one; the options (and --json) say so.
+        options.update(rigid_distance=args.rigid_tolerance, rigid_tolerance=None)
     if args.scale_free or args.ranks_only:
         options.update(rigid_tolerance=None, rigid_distance=None, similarity_consensus=args.scale_free)
     if args.consensus is not None:

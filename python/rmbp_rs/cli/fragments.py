@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rmbp_rs._core import InvalidInputError
+from rmbp_rs.cli._outputs import check_output_folder
 
 __all__ = ["add_fragments_command"]
 
@@ -16,7 +17,10 @@ def add_fragments_command(subparsers: Any) -> argparse.ArgumentParser:
     """Adds `rmbp fragments ...` to an argparse sub-parser collection."""
     frag: argparse.ArgumentParser = subparsers.add_parser("fragments", help="fuse an RGB-D sequence into fragments (TSDF)")
     frag.add_argument("sequence_dir", type=Path, help="folder in the 3DMatch / 7-Scenes layout")
-    frag.add_argument("out_dir", type=Path, help="where fragment_000.ply/.json, ... are written")
+    frag.add_argument(
+        "out_dir", type=Path,
+        help="where fragment_000.ply/.json, ... are written (a folder, created with its parents if missing; not inside sequence_dir)",
+    )  # fmt: skip
     frag.add_argument("--frames-per-fragment", type=int, default=50, help="consecutive frames per fragment (default 50)")
     frag.add_argument("--start", type=int, default=None, help="first frame id (default: the sequence's first)")
     frag.add_argument("--stop", type=int, default=None, help="frame id to stop before (default: after the last)")
@@ -34,6 +38,8 @@ def _fragments(args: argparse.Namespace) -> int:
 
     if args.frames_per_fragment < 1:
         raise InvalidInputError(f"--frames-per-fragment: expected an int >= 1, got {args.frames_per_fragment}")
+    # Before any frame is fused: the fragments must not land among the user's frames.
+    check_output_folder("out_dir", str(args.out_dir), [("sequence_dir", str(args.sequence_dir))])
     paths = build_fragments(
         args.sequence_dir,
         args.out_dir,

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from rmbp_rs._core import InvalidInputError
+from rmbp_rs.cli._outputs import STDOUT, check_output_files
 from rmbp_rs.formats import format_belief_match_file
 from rmbp_rs.io import write_atomically
 from rmbp_rs.pipeline.clouds import load_cloud
@@ -29,6 +30,15 @@ from rmbp_rs.pipeline.registration import register
 from rmbp_rs.pipeline.results import inlier_mask
 
 __all__ = ["add_register_command", "run_register"]
+
+# The default of the options that only some inputs or descriptors use: tells "not given" apart
+# from any value given (argparse converts a string default with `type`, so not a string), so that
+# a given option that cannot have an effect is refused rather than ignored.
+_NOT_GIVEN: Any = object()
+
+# The options that write, and those of them that take '-' for standard output.
+_OUTPUT_OPTIONS = ("--json", "--matches", "--png", "--ply")
+_STDOUT_OPTIONS = ("--json", "--matches")
 
 
 def _frames(text: str) -> tuple[int, int]:
@@ -57,7 +67,8 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
         "register",
         help="register SOURCE into TARGET's frame (FPFH + RMBP + RANSAC by default)",
         description="Registers SOURCE into TARGET's frame and prints T_target_source. Exit status: "
-        "0 registered, 1 the evidence was too weak (converged=false), 2 bad input.",
+        "0 registered, 1 the evidence was too weak (converged=false), 2 bad input, 141 standard output closed early "
+        "(e.g. piped into head).",
     )
     defaults = RegistrationConfig()
     parser.add_argument("source", help="point cloud (.ply/.pcd/.xyz/.pts) or an RGB-D sequence folder (with --source-frames)")
@@ -68,8 +79,9 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
         "(both descriptors' matches united), or any kind registered with register_descriptor",
     )  # fmt: skip
     parser.add_argument(
-        "--mvdesc-weights", default=defaults.descriptors.mvdesc_weights,
-        help=f"MVDesc model: a shipped name or a weights file from `rmbp train-mvdesc` (default {defaults.descriptors.mvdesc_weights})",
+        "--mvdesc-weights", default=_NOT_GIVEN,
+        help=f"MVDesc model: a shipped name or a weights file from `rmbp train-mvdesc` (default {defaults.descriptors.mvdesc_weights}; "
+        "only with an mvdesc descriptor)",
     )  # fmt: skip
     parser.add_argument("--voxel-size", type=float, default=defaults.downsample.voxel_size, help="voxel size in the clouds' unit (default 0.05)")
     parser.add_argument("--keypoints", choices=("voxel", "iss"), default=defaults.keypoints.method, help="keypoint detector (default voxel)")
@@ -88,18 +100,28 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
         f"(default {defaults.solve.min_thickness_factor:g}; none: off, e.g. for a scene that is one plane)",
     )  # fmt: skip
     parser.add_argument(
-        "--max-free-space", type=_optional_number, default=defaults.solve.max_free_space, metavar="F|none",
-        help=f"the verdict's free-space test (RGB-D sequences and fragments only): at most this fraction of each cloud's "
+        "--max-free-space", type=_optional_number, default=_NOT_GIVEN, metavar="F|none",
+        help=f"the verdict's free-space test (two RGB-D sequence folders only; a number is refused for point-cloud files, "
+        f"which have no depth frames): at most this fraction of each cloud's "
         f"projections into the other's depth frames may lie in space the camera saw empty "
         f"(default {defaults.solve.max_free_space:g}; none: off)",
     )  # fmt: skip
     parser.add_argument("--source-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a SOURCE sequence folder (B exclusive; fused by rmbp_rs.fragments.build_fragment)")
     parser.add_argument("--target-frames", type=_frames, default=None, metavar="A:B", help="frames A..B-1 of a TARGET sequence folder (B exclusive)")
-    parser.add_argument("--frames", type=_frames, nargs="+", default=None, metavar="A:B", help="frame ranges for sequence folders: one for both, or one for SOURCE then one for TARGET")
+    parser.add_argument(
+        "--frames", type=_frames, nargs="+", default=None, metavar="A:B",
+        help="frame ranges for sequence folders: one for every folder input, or one for SOURCE then one for TARGET "
+        "(two folders); not with --source-frames / --target-frames",
+    )  # fmt: skip
+    # Every output must be a new or replaceable file in an existing folder, outside the inputs, and
+    # no two outputs may share a path (checked before any work, `_check_outputs`).
     parser.add_argument("--json", default=None, metavar="OUT.json", help="write the result (transform, counts, timings, parameters); '-' for stdout")
-    parser.add_argument("--matches", default=None, metavar="OUT.txt", help="write the putative matches: N, then `x1 y1 z1 x2 y2 z2 prior belief`")
-    parser.add_argument("--png", default=None, metavar="OUT.png", help="write a picture of the alignment and the matches")
-    parser.add_argument("--ply", default=None, metavar="OUT.ply", help="write both clouds aligned, in two colours")
+    parser.add_argument(
+        "--matches", default=None, metavar="OUT.txt",
+        help="write the putative matches: N, then `x1 y1 z1 x2 y2 z2 prior belief`; '-' for stdout",
+    )  # fmt: skip
+    parser.add_argument("--png", default=None, metavar="OUT.png", help="write a picture of the alignment and the matches (PNG; the name must end in .png)")
+    parser.add_argument("--ply", default=None, metavar="OUT.ply", help="write both clouds aligned, in two colours (binary PLY; the name must end in .ply)")
     parser.add_argument("--quiet", action="store_true", help="print nothing on success")
     parser.set_defaults(handler=run_register)
     return parser
@@ -119,46 +141,103 @@ def _cli_input(spec: str, frames: tuple[int, int] | None, name: str) -> Any:
     return path
 
 
+def _apply_frames(args: argparse.Namespace, source_is_folder: bool, target_is_folder: bool) -> None:
+    """Turns `--frames` into `source_frames` / `target_frames`, refusing a range that would be
+    ignored: one that no input is a folder for, or `--frames` beside the per-side options."""
+    if args.frames is None:
+        return
+    given = " ".join(f"{a}:{b}" for a, b in args.frames)
+    if len(args.frames) > 2:
+        raise InvalidInputError(f"--frames: expected one or two ranges A:B, got {len(args.frames)} ({given})")
+    for option, value in (("--source-frames", args.source_frames), ("--target-frames", args.target_frames)):
+        if value is not None:
+            raise InvalidInputError(
+                f"--frames: contradicts {option} {value[0]}:{value[1]} (--frames {given} sets both sides' ranges); "
+                "give --frames alone, or --source-frames and --target-frames"
+            )
+    if not (source_is_folder or target_is_folder):
+        raise InvalidInputError(
+            f"--frames: neither source {args.source!r} nor target {args.target!r} is a sequence folder; "
+            "frame ranges apply to sequence folders only"
+        )
+    if len(args.frames) == 2 and not (source_is_folder and target_is_folder):
+        file_name, file_spec = ("source", args.source) if not source_is_folder else ("target", args.target)
+        raise InvalidInputError(
+            f"--frames: two ranges ({given}) are one for each sequence folder, but {file_name} {file_spec!r} is not a "
+            "sequence folder; give one range"
+        )
+    if source_is_folder:
+        args.source_frames = args.frames[0]
+    if target_is_folder:
+        args.target_frames = args.frames[-1]
+
+
+def _check_inapplicable(args: argparse.Namespace, config: RegistrationConfig, source_is_folder: bool, target_is_folder: bool) -> None:
+    """Refuses the options given that these inputs and this descriptor cannot use (they would be
+    ignored silently)."""
+    if args.mvdesc_weights is not _NOT_GIVEN and set(config.descriptors.kinds) <= {"fpfh"}:
+        raise InvalidInputError(
+            f"--mvdesc-weights: only an MVDesc descriptor uses a model, and --descriptor is {args.descriptor!r}; "
+            "give --descriptor mvdesc or mvdesc+fpfh, or drop --mvdesc-weights"
+        )
+    # `none` is allowed: the test is off either way for files, and scripts may turn it off always.
+    if args.max_free_space not in (_NOT_GIVEN, None) and not (source_is_folder and target_is_folder):
+        name, spec = ("source", args.source) if not source_is_folder else ("target", args.target)
+        raise InvalidInputError(
+            f"--max-free-space: the free-space test reads the depth frames of two RGB-D sequence folders, and {name} "
+            f"{spec!r} is not one; drop --max-free-space {args.max_free_space:g}"
+        )
+
+
+def _check_outputs(args: argparse.Namespace, weights: str) -> tuple[Path, ...]:
+    """Refuses bad output paths before any work (`rmbp_rs.cli._outputs.check_output_files`);
+    returns the input files, which the writers protect once more when they write."""
+    inputs = [("source", args.source), ("target", args.target)]
+    if os.path.isfile(weights):
+        inputs.append(("--mvdesc-weights", weights))
+    check_output_files(
+        [(option, getattr(args, option[2:])) for option in _OUTPUT_OPTIONS],
+        inputs,
+        stdout=_STDOUT_OPTIONS,
+        suffixes={"--png": ".png", "--ply": ".ply"},
+    )
+    return tuple(Path(p) for _, p in inputs if os.path.isfile(p))
+
+
 def run_register(args: argparse.Namespace) -> int:
     """Runs `rmbp register`; returns 0 when registered, 1 when the evidence was too weak.
     Bad input raises `InvalidInputError` (the caller maps it to exit status 2)."""
     from rmbp_rs.render import render_registration_png, write_aligned_ply
 
+    defaults = RegistrationConfig()
+    weights = defaults.descriptors.mvdesc_weights if args.mvdesc_weights is _NOT_GIVEN else args.mvdesc_weights
+    max_free_space = defaults.solve.max_free_space if args.max_free_space is _NOT_GIVEN else args.max_free_space
     config = RegistrationConfig(
         downsample=DownsampleConfig(voxel_size=args.voxel_size),
         keypoints=KeypointConfig(method=args.keypoints, max_count=args.max_keypoints),
-        descriptors=DescriptorConfig(kind=args.descriptor, mvdesc_weights=args.mvdesc_weights),
+        descriptors=DescriptorConfig(kind=args.descriptor, mvdesc_weights=weights),
         filter=FilterConfig(method=args.filter),
         solve=SolveConfig(
             method=args.solver,
             min_margin=args.min_margin,
             min_thickness_factor=args.min_thickness,
-            max_free_space=args.max_free_space,
+            max_free_space=max_free_space,
         ),
         refine=RefineConfig(icp=bool(args.icp)),
     )
-    if args.frames is not None:
-        if len(args.frames) > 2:
-            raise InvalidInputError(f"--frames: expected one or two ranges A:B, got {len(args.frames)}")
-        # --frames only applies to the inputs that are sequence folders.
-        if Path(args.source).is_dir():
-            args.source_frames = args.source_frames or args.frames[0]
-        if Path(args.target).is_dir():
-            args.target_frames = args.target_frames or args.frames[-1]
+    source_is_folder, target_is_folder = Path(args.source).is_dir(), Path(args.target).is_dir()
+    _apply_frames(args, source_is_folder, target_is_folder)
+    _check_inapplicable(args, config, source_is_folder, target_is_folder)
+    # Before the inputs are read: building a fragment from a sequence folder takes seconds.
+    inputs = _check_outputs(args, weights)
     source = _cli_input(args.source, args.source_frames, "source")
     target = _cli_input(args.target, args.target_frames, "target")
-    inputs = tuple(Path(p) for p in (args.source, args.target) if Path(p).is_file())
-    outputs = [p for p in (args.json, args.matches, args.png, args.ply) if p not in (None, "-")]
-    for output in outputs:
-        for guarded in inputs:
-            if Path(output).exists() and os.path.samefile(output, guarded):
-                raise InvalidInputError(f"output: {output!r} is an input file; refusing to overwrite it")
 
     result = register(source, target, config=config)
     summary = result.to_dict()
     summary["source"], summary["target"] = str(args.source), str(args.target)
 
-    if args.json == "-":
+    if args.json == STDOUT:
         print(json.dumps(summary, indent=2))
     elif args.json is not None:
         write_atomically(args.json, json.dumps(summary, indent=2) + "\n", protect=inputs)
@@ -169,7 +248,10 @@ def run_register(args: argparse.Namespace) -> int:
         text = format_belief_match_file(
             result.keypoints_source[pairs[:, 0]], result.keypoints_target[pairs[:, 1]], result.prior, belief
         )
-        write_atomically(args.matches, text, protect=inputs)
+        if args.matches == STDOUT:
+            sys.stdout.write(text)
+        else:
+            write_atomically(args.matches, text, protect=inputs)
     if args.png is not None or args.ply is not None:
         points_source = np.asarray(load_cloud(source, name="source").points)
         points_target = np.asarray(load_cloud(target, name="target").points)
@@ -192,7 +274,8 @@ def run_register(args: argparse.Namespace) -> int:
         if args.ply is not None:
             write_aligned_ply(args.ply, points_source, points_target, result.T_target_source, protect=inputs)
 
-    if not args.quiet and args.json != "-":
+    # Standard output carries one machine-readable text when asked to; the summary then stays out of it.
+    if not args.quiet and STDOUT not in (args.json, args.matches):
         T = result.T_target_source
         status = "registered" if result.converged else f"FAILED: {result.reason}"
         print(f"rmbp register: {status}")
