@@ -125,6 +125,14 @@ def test_authors_preset_input_rules(rng):
         rmbp_rs.rmbp(rng.random((100, 3)), rng.random((100, 3)), config=RMBPConfig.authors())
     with pytest.raises(InvalidInputError, match="algorithm"):
         RMBPConfig(algorithm="paper")
+    # Fields the authors' algorithm does not read are refused, not ignored.
+    import dataclasses
+
+    for field, value in (("rigid_distance", 0.05), ("consensus_distance", 0.1), ("rigid_tolerance", 0.2)):
+        with pytest.raises(InvalidInputError, match=f"RMBPConfig.{field}: expected None with algorithm='authors'"):
+            dataclasses.replace(RMBPConfig.authors(), **{field: value})
+    with pytest.raises(InvalidInputError, match="rigid_tolerance: expected None with algorithm='authors'"):
+        RMBPConfig(algorithm="authors")  # the default's relative test is on
 
 
 def test_filter_preset_authors(tmp_path):

@@ -171,6 +171,14 @@ class RMBPConfig:
             )
         if self.algorithm == "authors" and self.similarity_consensus:
             raise InvalidInputError("RMBPConfig.similarity_consensus: expected False with algorithm='authors' (the authors' algorithm has no consensus step), got True")
+        # The authors' engine reads none of these; accepting them would run a filter other than
+        # the one the config says (the CLI's --preset authors refuses the same flags).
+        for name in ("rigid_tolerance", "rigid_distance", "consensus_distance"):
+            if self.algorithm == "authors" and getattr(self, name) is not None:
+                raise InvalidInputError(
+                    f"RMBPConfig.{name}: expected None with algorithm='authors' (the authors' algorithm has no rigidity "
+                    f"test and no consensus step; RMBPConfig.authors() sets them so), got {getattr(self, name)!r}"
+                )
         _check_int(owner, "far_sample_rank", self.far_sample_rank, 1)
         _check_int(owner, "far_exact_below", self.far_exact_below, 0)
         if self.k is not None and self.l is not None and self.l < self.k:
