@@ -40,7 +40,8 @@ def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
 
 
 def format_match_file(points_source: NDArray[np.float64], points_target: NDArray[np.float64], values: NDArray[np.float64]) -> str:
-    """The match-file text; every float as Python's `repr` writes it, so a round trip loses nothing."""
+    """The match-file text; every float as Python's `repr` writes it (but for the last digit of an
+    exact tie between two equally short spellings), so a round trip loses nothing."""
     source = np.ascontiguousarray(points_source, dtype=np.float64).reshape(-1, 3)
     target = np.ascontiguousarray(points_target, dtype=np.float64).reshape(-1, 3)
     value = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)

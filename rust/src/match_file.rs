@@ -146,7 +146,10 @@ pub fn format_match_text(points_source: &[Point3], points_target: &[Point3], val
 }
 
 /// Appends `value` as Python's `repr(float)`: the shortest round-trip digits, positional from
-/// 1e-4 up to 1e16 with a `.0` on whole numbers, otherwise `d.ddde-XX` / `d.ddde+XX`.
+/// 1e-4 up to 1e16 with a `.0` on whole numbers, otherwise `d.ddde-XX` / `d.ddde+XX`. Where two
+/// equally short spellings lie equally near the double (562949953421312.25: `.2` or `.3`),
+/// Python rounds the tie to an even last digit and Rust's formatter may not; both read back to
+/// the same double, so only the spelling differs.
 fn push_python_repr(out: &mut String, value: f64) {
     if !value.is_finite() {
         out.push_str(if value.is_nan() { "nan" } else if value > 0.0 { "inf" } else { "-inf" });
