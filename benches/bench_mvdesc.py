@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+# The installed package (the wheel carries rmbp_rs, its compiled engine and mvdesc), not the source
+# tree, which holds no compiled `_core` unless built in place.
 
 
 def _median(function, repeats: int) -> float:

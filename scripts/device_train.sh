@@ -20,7 +20,7 @@
 # too slow for the CPU's 2 s per 1,000 descriptors, so a measurement of the paper's model, not a
 # candidate default. Measured here for a batch of 512: 13 ms of CPU per step outside the patches
 # (points, views), which bounds a step on the GPU; the lr drops 30% every 5,000 steps. Evaluate
-# what comes back here, on the CPU: benches/tune_mvdesc_patches.py --no-tfeat --weights W.pt
+# what comes back here, on the CPU: benches/tune_mvdesc_patches.py HARNESS_OUT --no-tfeat --weights W.pt
 # (tuning pairs), then the harness's descriptors suite.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."

@@ -4,7 +4,7 @@ every peer on the same inputs, one results file and one report.
     cases    the inputs: fragment pairs, ground truth, overlap splits, shared features (cached)
     peers    ours and every peer behind two signatures (registration, correspondences)
     sc2pcr   a NumPy reading of SC2-PCR (Chen et al. 2022), a peer no package provides
-    suites   the five suites' tasks, one row per (case, method)
+    suites   the six suites' tasks, one row per (case, method)
     runner   planning, the process pool or Ray, results.jsonl and resuming
     report   report.md and the plots, from the results alone
     cli      `rmbp bench`

@@ -487,14 +487,22 @@ PROVENANCE = """## What the defaults were tuned on
   the generated rooms before the harness ran it (79 of 90 registered against 78 with the estimate, 78 right of
   81 converged either way). The `ours` rows are therefore not held out from this choice; `ours-far-estimate`
   is the estimate beside them.
-- Rows from two engine builds: the `outliers`, `descriptors` and `hpatches` rows were measured with the engine
-  of before its large-size speed work of 2026-12-17 15:00 (prefetched scattered reads, flat graph buffers), the
-  `registration`, `correspondences` and `speed` rows with it. That change gives the same beliefs bit for bit
-  (checked on the speed suite's stress sets at 5k-500k and the authors' five files); in the rerun every
-  `registration` and `correspondences` row but the FGR ones (Open3D's FGR does not repeat exactly) matched the
-  earlier run in every field but the times. The `rmbp-scale-free` and `rmbp-ranks-only` rows of the `outliers`
-  and `correspondences` suites are a third build's (2026-12-17 17:10), which added the similarity consensus step;
-  it changes nothing for a config without `similarity_consensus`.
+- Where the rows come from (2026-12-18, one machine): `outliers`, `correspondences` and `hpatches` from the run of
+  09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
+  engine that now lands; `speed` from 14:06-14:11, alone, on that engine (with the input check of coordinates
+  above 1e150, which changes no result); `descriptors` and `registration` rerun at 15:42-16:06 on this session's
+  code, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
+  stand-ins had come from one seeded stream on both sides, so the k-th unseen keypoints of the two fragments
+  matched each other at distance 0: 152 wrong matches of 1,014 on `650->600`; every MVDesc row moved, FPFH's
+  did not; the fix follows from the stand-in's stated purpose, no figure was tuned), and (b) reads the planarity
+  test's support from both clouds (below). The `descriptors` rows were computed with the generated-room check of
+  (b) running beside them, so their times per 1,000 descriptors are inflated; `benches/bench_mvdesc.py` alone
+  gives the speed figure.
+- The planarity test reads the support of both directions (each source keypoint's nearest target descriptor,
+  and each target keypoint's nearest source descriptor) and keeps the thinner: prompted by `650->900` as bare
+  clouds (the reverse of this harness's `900->650`), whose wrong pose had 3.97 cm of support forward and 0.59 cm
+  backward. The threshold is unchanged; on the generated rooms (180 pairs) every figure stayed the same (163 right
+  of 165 converged; right poses' support now 1.34 voxels or more). No pair of this harness changed its verdict.
 - Scale-free mode (`rmbp-scale-free`, `RMBPConfig.scale_free()`: ranks only, then the similarity consensus step;
   `rmbp-ranks-only` is the same filter without that step): the step's tolerance is the 99% / 50% quantile ratio
   of 3-D Gaussian residual norms times its median residual (from theory, not tuned); its one tuned constant,

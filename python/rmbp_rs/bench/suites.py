@@ -1,4 +1,4 @@
-"""The five suites: which (case, method) tasks each runs, and how one task becomes one row.
+"""The six suites: which (case, method) tasks each runs, and how one task becomes one row.
 
 A task is a plain dict (JSON-able, so it travels to a pool worker or a Ray task unchanged):
 `{"suite", "case", "method", "input": {...}}`. `run_task` never raises: a failure is a row whose
