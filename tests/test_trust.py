@@ -391,10 +391,40 @@ def test_the_planarity_test_does_not_depend_on_which_cloud_is_the_source():
     data = require_data("7scenes-redkitchen")
     first, second = build_fragment(data, (650, 700)), build_fragment(data, (900, 950))
     voxel = rmbp_rs.RegistrationConfig().downsample.voxel_size
+    # The margin test's rivals from the source only: read from the target too, the margin test
+    # fails this pose first (margin 0.14), and this test is about the planarity test.
+    config = rmbp_rs.RegistrationConfig(solve=SolveConfig(rivals_both_ways=False))
     for source, target in ((first, second), (second, first)):
-        result = register(np.asarray(source.points), np.asarray(target.points))
+        result = register(np.asarray(source.points), np.asarray(target.points), config=config)
         rotation, _ = pose_errors(result.T_target_source, fragment_ground_truth(target, source))
         assert rotation > 90, rotation  # the wrong pose, found both ways
         each = (result.parameters["support_thickness_source_to_target"], result.parameters["support_thickness_target_to_source"])
         assert max(each) > 0.5 * voxel > min(each) == result.parameters["support_thickness"], each
         assert not result.converged and "lie on one plane" in result.reason, result.reason
+
+
+def test_the_margin_test_looks_for_rivals_from_the_target_too():
+    # 7-Scenes 600->800 as bare clouds (14% overlap): RANSAC from the source finds a pose 91 deg
+    # off and no rival of another basin as well supported (margin 1.0); RANSAC on each target
+    # keypoint's nearest source descriptor finds one (margin about 0.11). The verdict reads both.
+    from conftest import require_data
+    from rmbp_rs.fragments import build_fragment, fragment_ground_truth
+    from rmbp_rs.pipeline import RegistrationConfig, register
+    from rmbp_rs.stress import pose_errors
+
+    data = require_data("7scenes-redkitchen")
+    source, target = build_fragment(data, (600, 650)), build_fragment(data, (800, 850))
+    result = register(np.asarray(source.points), np.asarray(target.points))
+    rotation, _ = pose_errors(result.T_target_source, fragment_ground_truth(target, source))
+    assert rotation > 45, rotation  # the wrong pose
+    p = result.parameters
+    assert p["margin_source_to_target"] >= SolveConfig().min_margin > p["margin_target_to_source"] == result.margin, p
+    assert p["margin_direction"] == "target_to_source" and result.T_runner_up is not None
+    assert not result.converged and "read from the target" in result.reason, result.reason
+    one_way = register(np.asarray(source.points), np.asarray(target.points), config=RegistrationConfig(solve=SolveConfig(rivals_both_ways=False)))
+    assert "margin_target_to_source" not in one_way.parameters and one_way.margin == p["margin_source_to_target"]
+    # A right pose keeps its verdict: no rival either way.
+    right = register(np.asarray(build_fragment(data, (650, 700)).points), np.asarray(source.points))
+    assert right.converged and right.parameters["margin_target_to_source"] >= SolveConfig().min_margin, right.parameters
+    with pytest.raises(InvalidInputError, match="rivals_both_ways"):
+        SolveConfig(rivals_both_ways="yes")

@@ -124,6 +124,7 @@ def _ours(
     min_thickness_factor: float | None | str = "default",
     max_free_space: float | None | str = "default",
     far_estimate: bool = False,
+    rivals_both_ways: bool | None = None,
 ) -> Callable[[PreparedPair], Estimate]:
     def run(pair: PreparedPair) -> Estimate:
         from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, SolveConfig, register
@@ -143,6 +144,8 @@ def _ours(
             verdict["min_thickness_factor"] = min_thickness_factor
         if max_free_space != "default":
             verdict["max_free_space"] = max_free_space
+        if rivals_both_ways is not None:
+            verdict["rivals_both_ways"] = rivals_both_ways
         config = RegistrationConfig(
             downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
             filter=filter_config,
@@ -245,6 +248,8 @@ REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | 
     "ours-no-margin": (_ours(min_margin=None), None),
     "ours-margin-0.3": (_ours(min_margin=0.3, rival_support_ratio=0.85), None),
     "ours-no-thickness": (_ours(min_thickness_factor=None), None),
+    # The margin test's rivals from the source's RANSAC only (before 2026-12-18 16:20).
+    "ours-rivals-one-way": (_ours(rivals_both_ways=False), None),
     # The free-space test off, and at 0.05, the bound the generated tuning rooms suggested before
     # any real pair was seen (the default, 0.15, was set after this harness's 7-Scenes rows).
     "ours-no-free-space": (_ours(max_free_space=None), None),

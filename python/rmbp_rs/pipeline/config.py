@@ -302,6 +302,18 @@ class SolveConfig:
             converged, against 163 of 166), with the same 3 wrong ones; it was added after the
             harness had shown a right 10-30% pose (`950->650`) given up to a rival that violates
             the free space by 44%.
+        rivals_both_ways: with `consensus="nearest"` and `verify="fitness"`, the margin test also
+            looks for rivals from the target: RANSAC (the same settings and seed) on each target
+            keypoint's nearest source descriptor, its hypotheses judged in the target's terms
+            (support in that set, the target keypoints' fitness); the smaller of the two margins
+            counts (`parameters["margin_source_to_target"]`, `["margin_target_to_source"]`,
+            `["margin_direction"]`). Why: each direction's consensus set is a different sample of
+            the same matches, and a rival found one way only was the difference between a right
+            and a wrong verdict; on bare 7-Scenes clouds, both directions of every pair, a wrong
+            10-30% pose (`600->800`, 91 deg off) had no rival as well supported its way and
+            margin 0.11 the other way. Measured effect: see `benches/REPORT.md` and
+            `benches/RESULTS.md` (the tuning rooms, the harness, bare clouds both ways). It costs
+            a second RANSAC per pair. `False`: the source's rivals only (the earlier verdict).
         rival_support_ratio: a hypothesis of another basin competes (is a runner-up) only when
             RANSAC found at least this fraction of the chosen pose's support for it. 1.0: only a
             rival that RANSAC itself would not rank below the chosen pose makes the evidence
@@ -366,6 +378,7 @@ class SolveConfig:
     basin_factor: float = 6.0
     min_margin: float | None = DEFAULT_MIN_MARGIN
     rival_support_ratio: float = 1.0
+    rivals_both_ways: bool = True
     min_thickness_factor: float | None = DEFAULT_MIN_THICKNESS_FACTOR
     max_free_space: float | None = DEFAULT_MAX_FREE_SPACE
     free_space_tolerance_factor: float = 2.0
@@ -386,6 +399,7 @@ class SolveConfig:
         _boolean("SolveConfig", "uniform_stream", self.uniform_stream)
         _positive("SolveConfig", "basin_factor", self.basin_factor)
         _positive("SolveConfig", "rival_support_ratio", self.rival_support_ratio)
+        _boolean("SolveConfig", "rivals_both_ways", self.rivals_both_ways)
         if self.min_margin is not None and (
             isinstance(self.min_margin, bool) or not isinstance(self.min_margin, (int, float)) or not 0.0 <= float(self.min_margin) <= 1.0
         ):

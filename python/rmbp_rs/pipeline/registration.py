@@ -269,6 +269,13 @@ def register(
                     keypoints_source[reverse[:, 1]] @ T_chosen[:3, :3].T + T_chosen[:3, 3] - keypoints_target[reverse[:, 0]], axis=1
                 )
                 support_reverse = keypoints_target[reverse[residual_reverse < distance, 0]]
+                # A second RANSAC, from the target: only where a margin test will read it.
+                if solve_config.rivals_both_ways and solve_config.min_margin is not None and margin is not None:
+                    margin, T_runner_up = _runner_up_from_the_target(
+                        T_chosen, margin, T_runner_up, nearest_reverse.pairs, kept_pairs, keypoints_source, keypoints_target,
+                        solve_config, distance=distance, voxel=voxel, min_inliers=min_inliers,
+                        chosen_support=int(np.count_nonzero(residual_reverse < distance)), parameters=parameters,
+                    )  # fmt: skip
             parameters["num_consensus_candidates"] = len(pool)
             parameters["num_hypotheses"] = len(every.hypotheses)
         else:
@@ -294,9 +301,12 @@ def register(
         ambiguous = rival_violation <= solve_config.max_free_space
     if ambiguous:
         converged = False
+        from_target = parameters.get("margin_direction") == "target_to_source"
+        chosen_fitness = parameters["chosen_keypoint_fitness_target_to_source" if from_target else "chosen_keypoint_fitness"]
         reason = (
-            f"the evidence does not single out one pose: the best pose's keypoint fitness "
-            f"{parameters['chosen_keypoint_fitness']:.3f} beats the best pose of another basin "
+            f"the evidence does not single out one pose: "
+            + ("read from the target (RANSAC on each target keypoint's nearest source descriptor), " if from_target else "")
+            + f"the best pose's keypoint fitness {chosen_fitness:.3f} beats the best pose of another basin "
             f"({parameters['runner_up_keypoint_fitness']:.3f}, see T_runner_up) by a margin of {margin:.3f}, "
             f"below min_margin = {solve_config.min_margin:g}"
         )
@@ -395,6 +405,53 @@ def _descriptor_sets(name: str, given: Any, rows: int) -> list[NDArray[np.float3
             raise InvalidInputError(f"{label}: expected {rows} rows like the keypoints, got shape {desc.shape}")
         out.append(desc)
     return out
+
+
+def _runner_up_from_the_target(
+    T_chosen: NDArray[np.float64],
+    margin: float,
+    T_runner_up: NDArray[np.float64] | None,
+    reverse: NDArray[np.int64],
+    kept_pairs: NDArray[np.int64],
+    keypoints_source: NDArray[np.float64],
+    keypoints_target: NDArray[np.float64],
+    solve_config: Any,
+    *,
+    distance: float,
+    voxel: float,
+    min_inliers: int,
+    chosen_support: int,
+    parameters: dict[str, Any],
+) -> tuple[float, NDArray[np.float64] | None]:
+    """The margin test's rivals searched from the target too: RANSAC on the reverse consensus set
+    (each target keypoint's nearest source descriptor), its hypotheses judged in the target's
+    terms (support in that set, keypoint fitness of the target keypoints); the smaller margin
+    and its runner-up win."""
+    pool_target, pool_source = keypoints_target[reverse[:, 0]], keypoints_source[reverse[:, 1]]
+    weights = np.full(len(reverse), solve_config.unkept_weight)
+    rows = _rows_in(reverse, kept_pairs[:, ::-1], len(keypoints_target))
+    weights[rows[rows >= 0]] = 1.0
+    back = solve(pool_target, pool_source, solve_config, max_correspondence_distance=distance, sampling_weights=weights)
+    seen: dict[str, Any] = {}
+    if not len(back.hypotheses):
+        parameters["margin_direction"] = "source_to_target"
+        return margin, T_runner_up
+    margin_back, rival_back = _runner_up(
+        np.linalg.inv(T_chosen), back, keypoints_target, keypoints_source, distance=distance,
+        basin_distance=solve_config.basin_factor * voxel, min_support=min_inliers, chosen_support=chosen_support,
+        rival_support_ratio=solve_config.rival_support_ratio, parameters=seen,
+    )  # fmt: skip
+    parameters["margin_source_to_target"] = margin
+    parameters["margin_target_to_source"] = margin_back
+    parameters["num_runner_up_candidates_target_to_source"] = seen.get("num_runner_up_candidates")
+    parameters["chosen_keypoint_fitness_target_to_source"] = seen.get("chosen_keypoint_fitness")
+    if margin_back < margin and rival_back is not None:
+        parameters["margin_direction"] = "target_to_source"
+        parameters["runner_up_keypoint_fitness"] = seen["runner_up_keypoint_fitness"]
+        parameters["runner_up_support"] = seen.get("runner_up_support")
+        return margin_back, np.linalg.inv(rival_back)
+    parameters["margin_direction"] = "source_to_target"
+    return margin, T_runner_up
 
 
 def _free_space(
