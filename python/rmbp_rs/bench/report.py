@@ -490,8 +490,8 @@ PROVENANCE = """## What the defaults were tuned on
 - Where the rows come from (2026-12-18, one machine): `outliers`, `correspondences` and `hpatches` from the run of
   09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
   engine that now lands; `speed` from 14:06-14:11, alone, on that engine (with the input check of coordinates
-  above 1e150, which changes no result); `descriptors` and `registration` rerun at 15:42-16:06 on this session's
-  code, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
+  above 1e150, which changes no result); `descriptors` rerun at 15:42-15:59 and `registration` at 16:38 on this
+  session's code, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
   stand-ins had come from one seeded stream on both sides, so the k-th unseen keypoints of the two fragments
   matched each other at distance 0: 152 wrong matches of 1,014 on `650->600`; every MVDesc row moved, FPFH's
   did not; the fix follows from the stand-in's stated purpose, no figure was tuned), and (b) reads the planarity
@@ -501,8 +501,15 @@ PROVENANCE = """## What the defaults were tuned on
 - The planarity test reads the support of both directions (each source keypoint's nearest target descriptor,
   and each target keypoint's nearest source descriptor) and keeps the thinner: prompted by `650->900` as bare
   clouds (the reverse of this harness's `900->650`), whose wrong pose had 3.97 cm of support forward and 0.59 cm
-  backward. The threshold is unchanged; on the generated rooms (180 pairs) every figure stayed the same (163 right
+  backward. The threshold is unchanged; on the generated rooms (180 pairs) every figure stayed the same (162 right
   of 165 converged; right poses' support now 1.34 voxels or more). No pair of this harness changed its verdict.
+- The margin test looks for rivals from the target too (`SolveConfig.rivals_both_ways`; `ours-rivals-one-way` is
+  the earlier verdict): prompted by `600->800` as bare clouds (the reverse of this harness's `800->600`), a wrong
+  pose with no rival its way and margin 0.11 the other way. Checked on the generated rooms before this harness ran
+  it: `ours` 161 right of 163 converged (162 of 165 one way), without the free-space test (as for bare clouds) 158
+  of 164 (162 of 172): four right poses given up for four wrong ones caught. No pair of this harness changed its
+  verdict; bare clouds both ways (`benches/RESULTS.md`): 8 right of 8 converged at 10-30% (8 of 9 one way). It
+  costs a second RANSAC: 0.165 s per pair above 30% against 0.153 one way, 0.71 against 0.43 s at 10-30%.
 - Scale-free mode (`rmbp-scale-free`, `RMBPConfig.scale_free()`: ranks only, then the similarity consensus step;
   `rmbp-ranks-only` is the same filter without that step): the step's tolerance is the 99% / 50% quantile ratio
   of 3-D Gaussian residual norms times its median residual (from theory, not tuned); its one tuned constant,
