@@ -68,6 +68,25 @@ def test_shifted_far_from_origin(rng, offset):
     np.testing.assert_array_equal(result.inliers, plain.inliers)
 
 
+@pytest.mark.parametrize("scale", [1e-200, 1e-40, 1e40, 1e100, 1e140])
+def test_any_scale_the_engine_takes(rng, scale):
+    # Clouds and distance scaled together are the same problem. The hypotheses are scored in f32,
+    # whose squared residuals overflow at 1e40 and vanish at 1e-40: those scales returned the
+    # identity with no inlier until the engine measured the clouds in units of the distance.
+    T = CASES[1]
+    source, target, is_inlier = correspondences(rng, T)
+    plain = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03)
+    result = rmbp_rs.ransac(source * scale, target * scale, max_correspondence_distance=0.03 * scale)
+    assert result.converged
+    unscaled = result.T_target_source.copy()
+    unscaled[:3, 3] /= scale
+    rotation, translation = pose_errors(unscaled, T)
+    assert rotation < ROTATION_TOLERANCE_DEG and translation < TRANSLATION_TOLERANCE
+    assert result.inliers[is_inlier].mean() > 0.95
+    assert abs(int(result.inliers.sum()) - int(plain.inliers.sum())) <= 2
+    assert result.inlier_rmse / scale == pytest.approx(plain.inlier_rmse, rel=0.05)
+
+
 def test_seeded_and_deterministic(rng):
     source, target, _ = correspondences(rng, CASES[1], inlier_ratio=0.1)
     config = rmbp_rs.RansacConfig(max_iterations=5000, seed=7)

@@ -15,10 +15,12 @@
 //! therefore the same for any number of threads.
 //!
 //! Numerics: both clouds are centred on their own centroid before anything else, so clouds far
-//! from the origin (shifted copies, georeferenced scans) lose no precision. Hypotheses are scored
-//! in `f32` on the centred coordinates (twice the SIMD width of `f64`; the rounding, about 1e-7 of
-//! the cloud's extent, only matters for residuals within that distance of the threshold); the
-//! refit, the reported inliers and `inlier_rmse` are computed in `f64`.
+//! from the origin (shifted copies, georeferenced scans) lose no precision, and measured in units
+//! of the power of two nearest `max_correspondence_distance`, so that any scale the engine takes
+//! (coordinates up to 1e150, or far below 1) scores alike; a power of two changes no rounding.
+//! Hypotheses are scored in `f32` on those coordinates (twice the SIMD width of `f64`; the
+//! rounding, about 1e-7 of the cloud's extent, only matters for residuals within that distance of
+//! the threshold); the refit, the reported inliers and `inlier_rmse` are computed in `f64`.
 
 use nalgebra::{Matrix3, Vector3};
 use rayon::prelude::*;
@@ -111,12 +113,18 @@ pub fn ransac(
     validate(points_source, points_target, max_correspondence_distance, config)?;
     let sampler = Sampler::new(n, sampling_weights)?;
 
-    // Step 1: centre both clouds (precision far from the origin; f32 scoring).
+    // Step 1: centre both clouds (precision far from the origin) and measure them in units of the
+    // power of two nearest `max_correspondence_distance` (f32 scoring at any scale: squared
+    // residuals of clouds at 1e40, or at 1e-40, would overflow or vanish in f32). A power of two
+    // scales every f64 and f32 operation exactly, so the result at ordinary scales is unchanged
+    // bit for bit.
+    let unit = power_of_two_near(max_correspondence_distance);
     let centroid_source = centroid(points_source);
     let centroid_target = centroid(points_target);
-    let source = centred(points_source, &centroid_source);
-    let target = centred(points_target, &centroid_target);
+    let source = centred_in_units(points_source, &centroid_source, unit);
+    let target = centred_in_units(points_target, &centroid_target, unit);
     let soa = Soa::new(&source, &target);
+    let max_correspondence_distance = max_correspondence_distance / unit;
     let threshold2 = max_correspondence_distance * max_correspondence_distance;
     let edge_ratio2 = config.edge_length_ratio.map(|r| r * r);
     let isa = Isa::detect();
@@ -212,8 +220,8 @@ pub fn ransac(
         .filter(|&i| inliers[i])
         .map(|i| residual2(&rotation, &translation, &source[i], &target[i]))
         .sum();
-    // Back to the input frames: q = R (p - c_s) + t + c_t.
-    let world = |r: &Matrix3<f64>, t: &Vector3<f64>| to_matrix4(r, &(t + c_t - r * c_s));
+    // Back to the input frames and unit: q = R (p - c_s) + unit t + c_t.
+    let world = |r: &Matrix3<f64>, t: &Vector3<f64>| to_matrix4(r, &(t * unit + c_t - r * c_s));
     let hypotheses = refitted.iter().map(|(r, t, mask)| (world(r, t), count_true(mask))).collect();
 
     Ok(RansacResult {
@@ -221,7 +229,7 @@ pub fn ransac(
         inliers,
         iterations: drawn,
         fitness: num_inliers as f64 / n as f64,
-        inlier_rmse: (sum_squares / num_inliers as f64).sqrt(),
+        inlier_rmse: (sum_squares / num_inliers as f64).sqrt() * unit,
         hypotheses,
     })
 }
@@ -508,8 +516,18 @@ fn centroid(points: &[Point3]) -> Point3 {
     sum.map(|s| s / points.len() as f64)
 }
 
-fn centred(points: &[Point3], c: &Point3) -> Vec<Point3> {
-    points.iter().map(|p| [p[0] - c[0], p[1] - c[1], p[2] - c[2]]).collect()
+/// `(p - c) / unit` for each point; `unit` is a power of two, so the division is exact.
+fn centred_in_units(points: &[Point3], c: &Point3, unit: f64) -> Vec<Point3> {
+    let scale = 1.0 / unit;
+    points.iter().map(|p| [(p[0] - c[0]) * scale, (p[1] - c[1]) * scale, (p[2] - c[2]) * scale]).collect()
+}
+
+/// The power of two nearest `value` (finite, > 0) on a log scale, kept within the range where it
+/// and its reciprocal are normal doubles.
+fn power_of_two_near(value: f64) -> f64 {
+    let exponent = value.log2().round().clamp(-1000.0, 1000.0) as i64;
+    // Built from its bits: exactly 2^exponent.
+    f64::from_bits(((exponent + 1023) as u64) << 52)
 }
 
 fn identity4() -> [[f64; 4]; 4] {
@@ -908,6 +926,34 @@ mod tests {
                 // Centring makes the shifted problem the same problem: same sample choice.
                 assert_eq!(shifted.inliers, forward.inliers, "shifted vs forward inliers, {what}");
             }
+        }
+    }
+
+    #[test]
+    fn every_scale_the_engine_takes_scores_alike() {
+        // Clouds and threshold scaled together: the same problem. In f32, squared residuals of
+        // clouds at 1e40 overflow and at 1e-40 vanish; before the unit rescaling both returned the
+        // identity with no inlier. A power of two changes no rounding: the same result bit for bit.
+        let truth = transform(&rotation([0.3, -0.5, 0.8], 60.0), &Vector3::new(1.5, -0.7, 0.4));
+        let p = problem(200, 300, 0.005, truth, 21);
+        let threshold = 0.03;
+        let reference = ransac(&p.source, &p.target, threshold, None, &config(5_000)).unwrap();
+        check(&reference, &p.truth, &p.is_inlier, 0.5, 0.02, "scale 1");
+        let scaled = |points: &[Point3], s: f64| points.iter().map(|q| q.map(|v| v * s)).collect::<Vec<Point3>>();
+        for exponent in [-1000, -130, -60, 60, 130, 480] {
+            let s = 2f64.powi(exponent);
+            let r = ransac(&scaled(&p.source, s), &scaled(&p.target, s), threshold * s, None, &config(5_000)).unwrap();
+            assert_eq!(r.inliers, reference.inliers, "scale 2^{exponent}");
+            assert_eq!(r.inlier_rmse, reference.inlier_rmse * s, "scale 2^{exponent}");
+            let unscaled: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| if j == 3 && i < 3 { r.t_target_source[i][3] / s } else { r.t_target_source[i][j] }));
+            assert_eq!(unscaled, reference.t_target_source, "scale 2^{exponent}");
+        }
+        for s in [1e-200, 1e-40, 1e40, 1e100, 1e140] {
+            let r = ransac(&scaled(&p.source, s), &scaled(&p.target, s), threshold * s, None, &config(5_000)).unwrap();
+            let unscaled: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| if j == 3 && i < 3 { r.t_target_source[i][3] / s } else { r.t_target_source[i][j] }));
+            let mut in_units = r.clone();
+            in_units.t_target_source = unscaled;
+            check(&in_units, &p.truth, &p.is_inlier, 0.5, 0.02, &format!("scale {s:e}"));
         }
     }
 
