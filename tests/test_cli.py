@@ -70,7 +70,9 @@ def test_filter_default_output_and_refuses_to_overwrite_input(match_file, capsys
     [
         ("", "empty"),
         ("3\n0 0 0 1 1 1 0.5\n", "N = 3 but 1"),
-        ("2\n0 0 0 1 1 1 0.5\n0 0 0 1 1 1\n", "line 3.*6 fields"),
+        ("2\n0 0 0 1 1 1 0.5\n0 0 0 1 1 1\n", "line 3 has 6 fields, expected 7 as the first match line"),
+        ("1\n0 0 0 1 1 1\n", "line 2 has 6 fields, expected 7 .* or 8"),
+        ("2\n0 0 0 1 1 1 0.5 0.9\n0 0 0 1 1 1 0.5\n", "line 3 has 7 fields, expected 8"),
         ("1\n0 0 0 1 1 x 0.5\n", "not numeric"),
         ("abc\n", "first line"),
         ("2\n0 0 0 1 1 1 0.5\n0 0 nan 1 1 1 0.5\n", "non-finite"),

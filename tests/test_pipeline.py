@@ -18,6 +18,8 @@ import pytest
 
 from conftest import require_data
 from rmbp_rs._core import InvalidInputError
+from rmbp_rs.cli import main
+from rmbp_rs.io import read_match_file
 
 o3d = pytest.importorskip("open3d")
 pipeline = pytest.importorskip("rmbp_rs.pipeline")
@@ -439,6 +441,13 @@ def test_register_command_writes_every_output(kitchen, tmp_path, capsys):
     assert int(lines[0]) == summary["num_putative"] == len(lines) - 1
     rows = np.array([[float(v) for v in line.split()] for line in lines[1:]])
     assert rows.shape[1] == 8 and ((0 <= rows[:, 6:]) & (rows[:, 6:] <= 1)).all()
+    # The file reads back (the prior as the value, the belief beside it), and `rmbp filter` takes it.
+    back = read_match_file(out["matches.txt"])
+    np.testing.assert_array_equal(back.values, rows[:, 6])
+    np.testing.assert_array_equal(back.belief, rows[:, 7])
+    filtered = tmp_path / "filtered.txt"
+    assert main(["filter", str(out["matches.txt"]), "-o", str(filtered)]) in (0, 1)
+    assert read_match_file(filtered).belief is None
     png_size(out["view.png"])
     assert out["aligned.ply"].stat().st_size > 0
     # An output that names an input is refused before anything runs.

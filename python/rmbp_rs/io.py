@@ -23,20 +23,30 @@ __all__ = ["MatchFile", "format_match_file", "publish_mode", "read_match_file", 
 
 @dataclass(frozen=True)
 class MatchFile:
-    """The content of a match file."""
+    """The content of a match file.
+
+    Attributes:
+        points_source, points_target: (N, 3) matched points.
+        values: (N,) the 7th column: the prior of an input file, the belief of a filter's output.
+        belief: (N,) the 8th column of a file that has one on every line (`rmbp register
+            --matches` writes `prior belief`), else None.
+    """
 
     points_source: NDArray[np.float64]
     points_target: NDArray[np.float64]
     values: NDArray[np.float64]
+    belief: NDArray[np.float64] | None = None
 
 
 def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
-    """Reads a match file; the header's N must equal the number of match lines. Parsed by the
-    engine (`rust/src/match_file.rs`), whose errors give the file's line number and the line."""
+    """Reads a match file of 7 columns (`x1 y1 z1 x2 y2 z2 value`) or 8 (`... prior belief`, as
+    `rmbp register --matches` writes); every line must have the first line's count, and the
+    header's N must equal the number of match lines. Parsed by the engine
+    (`rust/src/match_file.rs`), whose errors give the file's line number and the line."""
     path = Path(path)
     text = read_text(path, "match_file")
-    points_source, points_target, values = _core.parse_match_text(text, repr(str(path)))
-    return MatchFile(points_source=points_source, points_target=points_target, values=values)
+    points_source, points_target, values, belief = _core.parse_match_text(text, repr(str(path)))
+    return MatchFile(points_source=points_source, points_target=points_target, values=values, belief=belief)
 
 
 def format_match_file(points_source: NDArray[np.float64], points_target: NDArray[np.float64], values: NDArray[np.float64]) -> str:

@@ -3,7 +3,9 @@
 //! 38,550-row file the Python reader took about 0.15 s, this one about 0.01 s).
 //!
 //! A match file holds a first line N, then N lines `x1 y1 z1 x2 y2 z2 value`: a source point, its
-//! matched target point and a per-match value (the prior on input, the belief on output). ASCII
+//! matched target point and a per-match value (the prior on input, the belief on output). A file
+//! whose lines all hold an 8th field, `x1 y1 z1 x2 y2 z2 prior belief` as `rmbp register --matches`
+//! writes it, is read too: the 7th field is the value and the 8th is kept apart. ASCII
 //! whitespace separates fields, as in the authors' C++ reader (`>>` in the C locale); blank lines
 //! are ignored. (Splitting on Unicode whitespace instead took half of the parse's time.)
 
@@ -18,8 +20,10 @@ pub struct MatchRows {
     pub points_source: Vec<Point3>,
     /// The target point of each match.
     pub points_target: Vec<Point3>,
-    /// The last column of each match (prior or belief).
+    /// The 7th column of each match (the prior, or the belief of a filter's output).
     pub values: Vec<f64>,
+    /// The 8th column, in a file that has one on every line (a belief beside the prior).
+    pub beliefs: Option<Vec<f64>>,
 }
 
 /// Why a text is not a match file. `line` is the 1-based line number in the file (blank lines
@@ -43,13 +47,27 @@ pub enum MatchFileError {
         /// The number of non-blank lines after it.
         lines: usize,
     },
-    /// A match line without exactly 7 fields.
-    #[error("line {line} has {fields} fields, expected 7 (x1 y1 z1 x2 y2 z2 prior): {text:?}")]
+    /// A first match line without 7 or 8 fields.
+    #[error("line {line} has {fields} fields, expected 7 (x1 y1 z1 x2 y2 z2 prior) or 8 (x1 y1 z1 x2 y2 z2 prior belief): {text:?}")]
     Fields {
         /// 1-based line number.
         line: usize,
         /// Its number of fields.
         fields: usize,
+        /// The line.
+        text: String,
+    },
+    /// A later match line whose field count differs from the first match line's.
+    #[error("line {line} has {fields} fields, expected {expected} as the first match line (line {first}) has: {text:?}")]
+    Mixed {
+        /// 1-based line number.
+        line: usize,
+        /// Its number of fields.
+        fields: usize,
+        /// The first match line's number of fields (7 or 8).
+        expected: usize,
+        /// 1-based line number of the first match line.
+        first: usize,
         /// The line.
         text: String,
     },
@@ -85,35 +103,61 @@ pub fn parse_match_text(text: &str) -> Result<MatchRows, MatchFileError> {
     if body.len() != count {
         return Err(MatchFileError::Count { count, lines: body.len() });
     }
+    // The first match line sets the layout, 7 or 8 fields; every other line must follow it (a
+    // file that mixes them is damaged, and guessing which column is the prior would be wrong).
+    let layout = match body.first() {
+        None => Layout { fields: 7, first: 0 },
+        Some(&(index, line)) => match line.split_ascii_whitespace().count() {
+            fields @ (7 | 8) => Layout { fields, first: index + 1 },
+            // Read as a 7-field line: a non-numeric field is the error to report, if there is one.
+            _ => return Err(parse_line(index + 1, line, Layout { fields: 7, first: index + 1 }).unwrap_err()),
+        },
+    };
     // Lines are parsed in parallel (number parsing is nearly all of the time); the first bad line
     // in file order is the one reported, whatever the thread timing.
-    let parsed: Vec<Result<[f64; 7], MatchFileError>> = body.par_iter().with_min_len(1024).map(|&(index, line)| parse_line(index + 1, line)).collect();
+    let parsed: Vec<Result<[f64; 8], MatchFileError>> =
+        body.par_iter().with_min_len(1024).map(|&(index, line)| parse_line(index + 1, line, layout)).collect();
     let mut rows = MatchRows {
         points_source: Vec::with_capacity(count),
         points_target: Vec::with_capacity(count),
         values: Vec::with_capacity(count),
+        beliefs: (layout.fields == 8).then(|| Vec::with_capacity(count)),
     };
     for row in parsed {
         let fields = row?;
         rows.points_source.push([fields[0], fields[1], fields[2]]);
         rows.points_target.push([fields[3], fields[4], fields[5]]);
         rows.values.push(fields[6]);
+        if let Some(beliefs) = rows.beliefs.as_mut() {
+            beliefs.push(fields[7]);
+        }
     }
     Ok(rows)
 }
 
-/// One match line (`number`: its 1-based line number in the file).
-fn parse_line(number: usize, line: &str) -> Result<[f64; 7], MatchFileError> {
-    let mut fields = [0.0f64; 7];
+/// A file's match-line layout: its field count (7 or 8) and the line that set it.
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    fields: usize,
+    first: usize,
+}
+
+/// One match line (`number`: its 1-based line number in the file); an 8th field is 0 in a
+/// 7-field layout.
+fn parse_line(number: usize, line: &str, layout: Layout) -> Result<[f64; 8], MatchFileError> {
+    let mut fields = [0.0f64; 8];
     let mut filled = 0;
     for field in line.split_ascii_whitespace() {
-        if filled < 7 {
+        if filled < layout.fields {
             fields[filled] = field.parse::<f64>().map_err(|_| MatchFileError::NotNumeric { line: number, text: line.to_string() })?;
         }
         filled += 1;
     }
-    if filled != 7 {
-        return Err(MatchFileError::Fields { line: number, fields: filled, text: line.to_string() });
+    if filled != layout.fields {
+        return Err(match number == layout.first {
+            true => MatchFileError::Fields { line: number, fields: filled, text: line.to_string() },
+            false => MatchFileError::Mixed { line: number, fields: filled, expected: layout.fields, first: layout.first, text: line.to_string() },
+        });
     }
     if fields.iter().any(|v| !v.is_finite()) {
         return Err(MatchFileError::NonFinite { line: number, text: line.to_string() });
@@ -196,6 +240,17 @@ mod tests {
     }
 
     #[test]
+    fn an_eighth_column_is_read_as_the_belief() {
+        // `rmbp register --matches` writes the prior and the belief: the prior stays the value.
+        let rows = parse_match_text("2\n0 0 0\t1 1 1\t0.5\t0.25\n1 2 3\t4 5 6\t0.75\t1.0\n").unwrap();
+        assert_eq!(rows.values, vec![0.5, 0.75]);
+        assert_eq!(rows.beliefs, Some(vec![0.25, 1.0]));
+        assert_eq!(rows.points_target[1], [4.0, 5.0, 6.0]);
+        assert_eq!(parse_match_text("1\n0 0 0 1 1 1 0.5\n").unwrap().beliefs, None);
+        assert!(matches!(parse_match_text("1\n0 0 0 1 1 1 0.5 nan\n"), Err(MatchFileError::NonFinite { line: 2, .. })));
+    }
+
+    #[test]
     fn floats_are_spelled_as_python_repr() {
         let cases = [
             (0.1, "0.1"),
@@ -223,7 +278,16 @@ mod tests {
         assert!(matches!(parse_match_text("abc\n"), Err(MatchFileError::Header { .. })));
         assert!(matches!(parse_match_text("3\n0 0 0 1 1 1 0.5\n"), Err(MatchFileError::Count { count: 3, lines: 1 })));
         let blank_then_short = "2\n0 0 0 1 1 1 0.5\n\n0 0 0 1 1 1\n";
-        assert!(matches!(parse_match_text(blank_then_short), Err(MatchFileError::Fields { line: 4, fields: 6, .. })));
+        assert!(matches!(
+            parse_match_text(blank_then_short),
+            Err(MatchFileError::Mixed { line: 4, fields: 6, expected: 7, first: 2, .. })
+        ));
+        assert!(matches!(parse_match_text("1\n\n0 0 0 1 1 1\n"), Err(MatchFileError::Fields { line: 3, fields: 6, .. })));
+        assert!(matches!(parse_match_text("1\n0 0 0 1 1 1 0.5 0.9 2\n"), Err(MatchFileError::Fields { line: 2, fields: 9, .. })));
+        assert!(matches!(
+            parse_match_text("2\n0 0 0 1 1 1 0.5 0.9\n0 0 0 1 1 1 0.5\n"),
+            Err(MatchFileError::Mixed { line: 3, fields: 7, expected: 8, first: 2, .. })
+        ));
         assert!(matches!(parse_match_text("1\n0 0 0 1 1 x 0.5\n"), Err(MatchFileError::NotNumeric { line: 2, .. })));
         assert!(matches!(parse_match_text("1\r\n0 0 nan 1 1 1 0.5\r\n"), Err(MatchFileError::NonFinite { line: 2, .. })));
         let rows = parse_match_text("  1 \r\n\t0 0 0   1 1 1 0.5 \r\n\r\n").unwrap();

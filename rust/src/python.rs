@@ -352,8 +352,8 @@ fn py_filter_match_file(
     ))
 }
 
-/// Parses a match file's `text` into `(points_source (N, 3), points_target (N, 3), values (N,))`;
-/// `label` names the file in error messages.
+/// Parses a match file's `text` into `(points_source (N, 3), points_target (N, 3), values (N,),
+/// beliefs (N,) or None)`; `label` names the file in error messages.
 #[pyfunction]
 #[pyo3(name = "parse_match_text", signature = (text, label))]
 #[allow(clippy::type_complexity)]
@@ -361,7 +361,7 @@ fn py_parse_match_text<'py>(
     py: Python<'py>,
     text: String,
     label: String,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Option<Bound<'py, PyArray1<f64>>>)> {
     let rows = py
         .detach(|| run_parallel(|| match_file::parse_match_text(&text)))
         .map_err(|error| InvalidInputError::new_err(format!("match_file: {label}: {error}")))?;
@@ -371,7 +371,8 @@ fn py_parse_match_text<'py>(
             .map_err(|e| EngineFailure::new_err(format!("internal error: {e}")))
             .map(|array| array.into_pyarray(py))
     };
-    Ok((to_array(rows.points_source)?, to_array(rows.points_target)?, rows.values.into_pyarray(py)))
+    let beliefs = rows.beliefs.map(|beliefs| beliefs.into_pyarray(py));
+    Ok((to_array(rows.points_source)?, to_array(rows.points_target)?, rows.values.into_pyarray(py), beliefs))
 }
 
 /// The match-file text of the rows (Python-`repr` floats, so a round trip is exact).

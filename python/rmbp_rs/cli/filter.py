@@ -2,7 +2,9 @@
 
 It reads the authors' match-file format (first line N, then `x1 y1 z1 x2 y2 z2 prior`), runs RMBP
 and writes the kept matches in the same format with the belief as last column, as the authors'
-program does, so their users can switch with no conversion.
+program does, so their users can switch with no conversion. It also reads the 8-column files of
+`rmbp register --matches` (`... prior belief`): the 7th column is the prior, and the 8th, that
+run's belief, is not used.
 
 The command never imports NumPy: the engine parses the file, filters and formats the kept
 matches in one call (`_core.filter_match_file`), so start-up and file I/O stay small beside the
@@ -97,7 +99,9 @@ def fast_arguments(argv: list[str]) -> Any | None:
 def add_filter_command(subparsers: Any) -> argparse.ArgumentParser:
     """Adds `rmbp filter ...` to an argparse sub-parser collection."""
     filt: argparse.ArgumentParser = subparsers.add_parser("filter", help="filter a match file with RMBP")
-    filt.add_argument("match_file", help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior`")
+    filt.add_argument(
+        "match_file", help="match file: N, then N lines `x1 y1 z1 x2 y2 z2 prior` (an 8th column, a belief as `register --matches` writes, is not used)"
+    )
     filt.add_argument("-o", "--output", default=None, help="where to write the kept matches, in an existing folder ('-' for stdout; default MATCH_FILE's name + '.rmbp.txt')")
     filt.add_argument("--belief-threshold", type=float, default=None, help="keep matches with belief >= T (default 0.52)")
     filt.add_argument(
