@@ -3,7 +3,8 @@
 Per (pair, descriptor): putative (mutual) precision and recall at 0.1 m, feature-match recall
 (precision above 5%), time per 1,000 descriptors (MVDesc: frames read, views chosen, patches cut
 and the network, all included), and registration with RMBP (the pipeline's defaults) and without
-it (the same solver on every putative match), scored like the registration suite (RMSE < 0.2 m).
+it (the same solver on every putative match), scored like the registration suite (RMSE < 0.2 m);
+and, beside, with RMBP and the optional ICP refinement (`RefineConfig(icp=True)`, on the keypoints).
 
 Descriptors of a fragment are cached (`OUT/cache/descriptors/`), since a fragment takes part in
 several pairs; the time recorded is the computation's, whichever pair did it first. MVDesc needs
@@ -115,12 +116,13 @@ def _describe(
     return desc, seconds, views
 
 
-def _register(pair: PreparedPair, descriptors: tuple[Any, Any], filter_method: str) -> tuple[Any, float]:
-    from rmbp_rs.pipeline import FilterConfig, RegistrationConfig, register
+def _register(pair: PreparedPair, descriptors: tuple[Any, Any], filter_method: str, *, icp: bool = False) -> tuple[Any, float]:
+    from rmbp_rs.pipeline import FilterConfig, RefineConfig, RegistrationConfig, register
 
     config = RegistrationConfig(
         downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size),
         filter=FilterConfig(method=filter_method),  # type: ignore[arg-type]
+        refine=RefineConfig(icp=icp),
     )
     keypoints = (pair.keypoints_source, pair.keypoints_target)
     start = time.perf_counter()
@@ -164,8 +166,10 @@ def run_descriptor_task(task: dict[str, Any], row: dict[str, Any]) -> None:
     descriptors: tuple[Any, Any] = tuple(  # type: ignore[assignment]
         [d[0] for d in described[side]] if len(sets) > 1 else described[side][0][0] for side in ("source", "target")
     )
-    for filter_method, suffix in (("rmbp", ""), ("none", "_no_filter")):
-        result, elapsed = _register(pair, descriptors, filter_method)
+    # With ICP (`RefineConfig(icp=True)`, off by default) beside: how far the global pose is from
+    # the one the geometry settles on, whatever descriptor found its basin.
+    for filter_method, suffix, icp in (("rmbp", "", False), ("none", "_no_filter", False), ("rmbp", "_icp", True)):
+        result, elapsed = _register(pair, descriptors, filter_method, icp=icp)
         rmse = pair.rmse(result.T_target_source)
         row[f"success{suffix}"] = bool(rmse < 0.2)
         row[f"converged{suffix}"] = bool(result.converged)

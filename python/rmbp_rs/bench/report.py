@@ -357,7 +357,8 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         "same pairs. Putative (mutual) precision and recall at 0.1 m (recall: of the source keypoints with a target "
         "keypoint within 0.1 m under the truth); feature-match recall: pairs whose precision exceeds 5%; registration "
         "recall (RMSE < 0.2 m) with RMBP (the pipeline's defaults) and without it (the same solver on every nearest "
-        "match); time per 1,000 descriptors (MVDesc and TFeat: frames read, views chosen, patches cut and the network). "
+        "match), and with RMBP followed by the optional ICP refinement (`RefineConfig(icp=True)`, point-to-plane on the keypoints; "
+        "off by default, so the recall with RMBP is the target's figure); median RMSE over the group's pairs, failures included; time per 1,000 descriptors (MVDesc and TFeat: frames read, views chosen, patches cut and the network). "
         "MVDesc runs only where the fragments have RGB-D frames (the 7-Scenes sequence pairs). `mvdesc-32` (shipped: "
         "upright patches of 0.2 m half-side) and `mvdesc-32-centroid` (the same, patches turned to their intensity "
         "centroid) each continued `mvdesc-32-r12` (0.12 m, centroid-turned: the first model) for the same 85 minutes. "
@@ -389,13 +390,17 @@ def _descriptors(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
                 sum(r["feature_match"] for r in mine) / len(mine),
                 _mean(float(bool(r.get("success"))) for r in mine),
                 _mean(float(bool(r.get("success_no_filter"))) for r in mine),
+                _median(r.get("rmse_m") for r in mine),
+                _mean(float(bool(r.get("success_icp"))) for r in mine) if any("success_icp" in r for r in mine) else None,
+                _median(r.get("rmse_m_icp") for r in mine),
                 _mean(r["seconds_per_1000"] for r in mine),
                 _mean(r.get("seconds_registration") for r in mine),
             ]
         )
     lines += _table(
         ["descriptor", "data", "split", "pairs", "mean precision", "mean recall", "feature-match recall", "recall with RMBP",
-         "recall without", "s / 1000 descriptors", "s registration"],
+         "recall without", "median RMSE with RMBP (m)", "recall with RMBP + ICP", "median RMSE with RMBP + ICP (m)",
+         "s / 1000 descriptors", "s registration"],
         table,
     )  # fmt: skip
     return lines

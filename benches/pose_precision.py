@@ -1,0 +1,88 @@
+"""How precisely a descriptor's true matches pin the pose, on the four MVDesc tuning pairs of
+`benches/tune_mvdesc_patches.py` (650->600, 750->650, 900->800, 950->850 of `7scenes-redkitchen`
+frames 600-999).
+
+    .venv/bin/python benches/pose_precision.py HARNESS_OUT [--methods fpfh mvdesc-32]
+
+HARNESS_OUT is a folder a `rmbp bench descriptors` run wrote: its `cache/pairs/` holds the pairs'
+keypoints and truth, its `cache/descriptors/` the descriptors (computed where missing). Per pair and
+descriptor, over the nearest-descriptor matches (the solver's consensus set) and the mutual ones:
+how many are true within the solver's 0.075 m, their median residual under the truth, and the
+RMSE (the harness's measure) of a least-squares fit on all of those true matches, the best pose
+those matches can give; beside it, the pipeline's own global pose and the same pose after the
+optional ICP (`RefineConfig(icp=True)`). Nothing is tuned here: it explains a gap the
+descriptors suite shows (MVDesc's poses less precise than FPFH's where its matches are more
+precise).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _machine import describe  # noqa: E402
+
+TUNING_PAIRS = ("650-_600", "750-_650", "900-_800", "950-_850")
+SOLVE_DISTANCE = 0.075
+
+
+def least_squares_pose(points_source: np.ndarray, points_target: np.ndarray) -> np.ndarray:
+    """Kabsch: the rigid T_target_source minimising the squared residuals."""
+    centre_source, centre_target = points_source.mean(0), points_target.mean(0)
+    u, _, vt = np.linalg.svd((points_source - centre_source).T @ (points_target - centre_target))
+    flip = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    T = np.eye(4)
+    T[:3, :3] = vt.T @ flip @ u.T
+    T[:3, 3] = centre_target - T[:3, :3] @ centre_source
+    return T
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("harness_out", type=Path)
+    parser.add_argument("--methods", nargs="+", default=["fpfh", "mvdesc-32"])
+    args = parser.parse_args()
+
+    from rmbp_rs._engine import putative_matches
+    from rmbp_rs.bench.cases import load_prepared
+    from rmbp_rs.bench.descriptors import _describe
+    from rmbp_rs.pipeline import RefineConfig, RegistrationConfig, register
+    from rmbp_rs.stress import transform_points
+
+    files = sorted(p for p in (args.harness_out / "cache" / "pairs").glob("7scenes*.npz") if any(t in p.name for t in TUNING_PAIRS))
+    if len(files) != len(TUNING_PAIRS):
+        print(f"error: harness_out: expected the {len(TUNING_PAIRS)} tuning pairs in {args.harness_out}/cache/pairs, found {len(files)}", file=sys.stderr)
+        return 2
+    print(describe())
+    print("pair descriptor | nearest: true, median residual, fit on the true | mutual: the same | pipeline RMSE, with ICP")
+    for path in files:
+        pair = load_prepared(str(path))
+        moved = transform_points(pair.T_truth, pair.keypoints_source)
+        for name in args.methods:
+            desc = tuple(_describe(pair, side, name, args.harness_out, "")[0] for side in ("source", "target"))
+            cells = []
+            for mutual in (False, True):
+                rows = np.asarray(putative_matches(desc[0], desc[1], mutual=mutual).pairs)
+                residual = np.linalg.norm(moved[rows[:, 0]] - pair.keypoints_target[rows[:, 1]], axis=1)
+                true = residual < SOLVE_DISTANCE
+                fit = least_squares_pose(pair.keypoints_source[rows[true, 0]], pair.keypoints_target[rows[true, 1]])
+                cells.append(f"{int(true.sum()):5d} {np.median(residual[true]) * 100:4.1f} cm {pair.rmse(fit):.3f} m")
+            keypoints = (pair.keypoints_source, pair.keypoints_target)
+            poses = []
+            for icp in (False, True):
+                config = RegistrationConfig(
+                    downsample=dataclasses.replace(RegistrationConfig().downsample, voxel_size=pair.voxel_size), refine=RefineConfig(icp=icp)
+                )
+                result = register(*keypoints, keypoints=keypoints, descriptors=desc, config=config)
+                poses.append(f"{pair.rmse(result.T_target_source):.3f}" + ("" if result.converged else " (not converged)"))
+            print(f"{pair.spec.name} {name} | {cells[0]} | {cells[1]} | {poses[0]} m, {poses[1]} m", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
