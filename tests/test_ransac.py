@@ -72,7 +72,8 @@ def test_shifted_far_from_origin(rng, offset):
 def test_any_scale_the_engine_takes(rng, scale):
     # Clouds and distance scaled together are the same problem. The hypotheses are scored in f32,
     # whose squared residuals overflow at 1e40 and vanish at 1e-40: those scales returned the
-    # identity with no inlier until the engine measured the clouds in units of the distance.
+    # identity with no inlier until the engine measured the clouds in units of the power of two
+    # nearest the distance.
     T = CASES[1]
     source, target, is_inlier = correspondences(rng, T)
     plain = rmbp_rs.ransac(source, target, max_correspondence_distance=0.03)

@@ -2,7 +2,9 @@
 
 A match file holds a first line N, then N lines `x1 y1 z1 x2 y2 z2 value`: a source point, its
 matched target point, and a per-match value (the prior on input; the authors' program writes the
-belief there on output). Any whitespace separates fields.
+belief there on output). `rmbp register --matches` writes an 8th field, the belief beside the prior;
+such files are read too, when every line has the 8 fields. ASCII whitespace separates fields, as in
+the authors' C++ reader.
 """
 
 from __future__ import annotations

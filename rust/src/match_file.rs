@@ -154,9 +154,11 @@ fn parse_line(number: usize, line: &str, layout: Layout) -> Result<[f64; 8], Mat
         filled += 1;
     }
     if filled != layout.fields {
-        return Err(match number == layout.first {
-            true => MatchFileError::Fields { line: number, fields: filled, text: line.to_string() },
-            false => MatchFileError::Mixed { line: number, fields: filled, expected: layout.fields, first: layout.first, text: line.to_string() },
+        let text = line.to_string();
+        return Err(if number == layout.first {
+            MatchFileError::Fields { line: number, fields: filled, text }
+        } else {
+            MatchFileError::Mixed { line: number, fields: filled, expected: layout.fields, first: layout.first, text }
         });
     }
     if fields.iter().any(|v| !v.is_finite()) {

@@ -17,7 +17,8 @@
 //! Numerics: both clouds are centred on their own centroid before anything else, so clouds far
 //! from the origin (shifted copies, georeferenced scans) lose no precision, and measured in units
 //! of the power of two nearest `max_correspondence_distance`, so that any scale the engine takes
-//! (coordinates up to 1e150, or far below 1) scores alike; a power of two changes no rounding.
+//! (coordinates up to 1e150, or far below 1) scores alike; a power of two changes no rounding
+//! (short of overflow: coordinates 1e150 with a distance of 1e-200 are beyond any unit).
 //! Hypotheses are scored in `f32` on those coordinates (twice the SIMD width of `f64`; the
 //! rounding, about 1e-7 of the cloud's extent, only matters for residuals within that distance of
 //! the threshold); the refit, the reported inliers and `inlier_rmse` are computed in `f64`.
@@ -523,9 +524,9 @@ fn centred_in_units(points: &[Point3], c: &Point3, unit: f64) -> Vec<Point3> {
 }
 
 /// The power of two nearest `value` (finite, > 0) on a log scale, kept within the range where it
-/// and its reciprocal are normal doubles.
+/// and its reciprocal are normal doubles (2^-1022 ... 2^1022).
 fn power_of_two_near(value: f64) -> f64 {
-    let exponent = value.log2().round().clamp(-1000.0, 1000.0) as i64;
+    let exponent = value.log2().round().clamp(-1022.0, 1022.0) as i64;
     // Built from its bits: exactly 2^exponent.
     f64::from_bits(((exponent + 1023) as u64) << 52)
 }
@@ -668,7 +669,8 @@ impl Sampler {
     }
 }
 
-/// Centred coordinates in `f32`, one array per axis so the scoring loop vectorises.
+/// The centred coordinates, in units of the power of two nearest the inlier distance, in `f32`;
+/// one array per axis so the scoring loop vectorises.
 struct Soa {
     source: [Vec<f32>; 3],
     target: [Vec<f32>; 3],
@@ -940,19 +942,21 @@ mod tests {
         let reference = ransac(&p.source, &p.target, threshold, None, &config(5_000)).unwrap();
         check(&reference, &p.truth, &p.is_inlier, 0.5, 0.02, "scale 1");
         let scaled = |points: &[Point3], s: f64| points.iter().map(|q| q.map(|v| v * s)).collect::<Vec<Point3>>();
-        for exponent in [-1000, -130, -60, 60, 130, 480] {
+        // The estimate at scale s, its translation brought back to scale 1.
+        let unscaled = |m: &[[f64; 4]; 4], s: f64| -> [[f64; 4]; 4] {
+            std::array::from_fn(|i| std::array::from_fn(|j| if j == 3 && i < 3 { m[i][3] / s } else { m[i][j] }))
+        };
+        for exponent in [-1010, -130, -60, 60, 130, 480] {
             let s = 2f64.powi(exponent);
             let r = ransac(&scaled(&p.source, s), &scaled(&p.target, s), threshold * s, None, &config(5_000)).unwrap();
             assert_eq!(r.inliers, reference.inliers, "scale 2^{exponent}");
             assert_eq!(r.inlier_rmse, reference.inlier_rmse * s, "scale 2^{exponent}");
-            let unscaled: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| if j == 3 && i < 3 { r.t_target_source[i][3] / s } else { r.t_target_source[i][j] }));
-            assert_eq!(unscaled, reference.t_target_source, "scale 2^{exponent}");
+            assert_eq!(unscaled(&r.t_target_source, s), reference.t_target_source, "scale 2^{exponent}");
         }
         for s in [1e-200, 1e-40, 1e40, 1e100, 1e140] {
             let r = ransac(&scaled(&p.source, s), &scaled(&p.target, s), threshold * s, None, &config(5_000)).unwrap();
-            let unscaled: [[f64; 4]; 4] = std::array::from_fn(|i| std::array::from_fn(|j| if j == 3 && i < 3 { r.t_target_source[i][3] / s } else { r.t_target_source[i][j] }));
             let mut in_units = r.clone();
-            in_units.t_target_source = unscaled;
+            in_units.t_target_source = unscaled(&r.t_target_source, s);
             check(&in_units, &p.truth, &p.is_inlier, 0.5, 0.02, &format!("scale {s:e}"));
         }
     }

@@ -495,14 +495,18 @@ PROVENANCE = """## What the defaults were tuned on
 - Where the rows come from (2026-12-18, one machine): `outliers`, `correspondences` and `hpatches` from the run of
   09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
   engine that now lands; `speed` from 14:06-14:11, alone, on that engine (with the input check of coordinates
-  above 1e150, which changes no result); `descriptors` rerun at 15:42-15:59 and `registration` at 16:38 on this
-  session's code, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
+  above 1e150, which changes no result); `descriptors` computed at 15:42-15:59 and `registration` rerun at 16:38
+  on the code of that session, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
   stand-ins had come from one seeded stream on both sides, so the k-th unseen keypoints of the two fragments
   matched each other at distance 0: 152 wrong matches of 1,014 on `650->600`; every MVDesc row moved, FPFH's
   did not; the fix follows from the stand-in's stated purpose, no figure was tuned), and (b) reads the planarity
   test's support from both clouds (below). The `descriptors` rows were computed with the generated-room check of
   (b) running beside them, so their times per 1,000 descriptors are inflated; `benches/bench_mvdesc.py` alone
-  gives the speed figure.
+  gives the speed figure. The `descriptors` rows here are their rerun of 17:29-17:32 on those cached descriptors
+  (`/tmp/h26`), which adds the recall with RMBP + ICP and the median RMSE; precision, recall, success and RMSE
+  equal the 15:42 run's, the times per 1,000 are within 0.03 s of them (two workers had described the same
+  fragment at once, and the cache kept the last one's time), and `converged` differs on 5 rows (same poses),
+  since the rerun has the margin test's rivals from the target (below).
 - The planarity test reads the support of both directions (each source keypoint's nearest target descriptor,
   and each target keypoint's nearest source descriptor) and keeps the thinner: prompted by `650->900` as bare
   clouds (the reverse of this harness's `900->650`), whose wrong pose had 3.97 cm of support forward and 0.59 cm
