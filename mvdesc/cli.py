@@ -35,6 +35,25 @@ def _evaluation_frames_used(data: str, frames: range) -> range | None:
     return range(used[0], used[-1] + 1) if used else None
 
 
+def _outputs(out: Path, keep_at: list[int] | tuple[int, ...]) -> list[Path]:
+    """The files a training run writes for `--out OUT.pt`: the weights, the checkpoint, the curve,
+    the record (OUT.json), and per --keep-at step its weights and record."""
+    paths = [out, out.with_name(out.name + ".ckpt"), out.with_name(out.stem + ".curve.png"), out.with_name(out.stem + ".json")]
+    for step in keep_at:
+        kept = out.with_name(f"{out.stem}@{step}{out.suffix}")
+        paths += [kept, kept.with_name(kept.stem + ".json")]
+    return paths
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether `path` (existing or not) lies inside `folder`, links resolved."""
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return False
+    return True
+
+
 def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     from mvdesc.settings import TrainSettings
 
@@ -127,12 +146,26 @@ def run_train(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
-    out = Path(args.out)
-    checkpoint = out.with_name(out.name + ".ckpt")
-    if not args.resume and (out.exists() or checkpoint.exists()):
-        existing = str(out) if out.exists() else str(checkpoint)
-        print(f"error: --out: {existing!r} exists; pass --resume to continue its run, or choose another --out (nothing is overwritten)", file=sys.stderr)
+    if Path(args.out).suffix != ".pt":
+        print(f"error: --out: expected a weights file name ending in .pt (its record is written beside it as .json), got {args.out!r}", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    if _inside(out, Path(args.data)):
+        print(f"error: --out: {args.out!r} lies inside the --data folder {args.data!r}; write the weights elsewhere", file=sys.stderr)
+        return 2
+    bad_keep = [s for s in args.keep_at if not 1 <= s <= args.steps]
+    if bad_keep:
+        print(f"error: --keep-at: expected steps in 1..{args.steps} (--steps), got {bad_keep}", file=sys.stderr)
+        return 2
+    if not args.resume:
+        # Every file the run writes, checked before any work: nothing of the user's is replaced.
+        existing = [str(path) for path in _outputs(out, args.keep_at) if path.exists()]
+        if existing:
+            print(
+                f"error: --out: {existing[0]!r} exists; pass --resume to continue its run, or choose another --out (nothing is overwritten)",
+                file=sys.stderr,
+            )
+            return 2
     try:
         # Fail now, not after the first checkpoint interval, when --out cannot be written.
         import tempfile

@@ -283,8 +283,7 @@ def whiten_weights(
     metadata = {k: v for k, v in blob.items() if k not in ("state_dict", "whitening")}
     metadata["whitening"] = _whitening_record(whitening)
     _atomic_save(blob, Path(out))
-    with open(Path(out).with_name(Path(out).stem + ".json"), "w") as handle:
-        json.dump(metadata, handle, indent=2)
+    _atomic_write_json(metadata, Path(out).with_name(Path(out).stem + ".json"))
     log(f"wrote {out}: {weights} with a learned whitening from {whitening['pairs']} positive pairs of frames {whitening['frames']}")
     return metadata
 
@@ -367,6 +366,19 @@ def _atomic_save(obj: Any, path: Path) -> None:
         raise
 
 
+def _atomic_write_json(obj: Any, path: Path) -> None:
+    """`path` replaced whole or not at all (a reader never sees half a record)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as handle:
+            json.dump(obj, handle, indent=2)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
 def _plot(history: list[dict[str, float]], path: Path) -> None:
     try:
         import matplotlib
@@ -375,13 +387,14 @@ def _plot(history: list[dict[str, float]], path: Path) -> None:
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    steps = [h["step"] for h in history]
+    # A session that ran no step (a budget spent before the first) records its validation only.
+    trained = [h for h in history if "loss" in h and "accuracy" in h]
     fig, (left, right) = plt.subplots(1, 2, figsize=(10, 3.6))
-    left.plot(steps, [h["loss"] for h in history], label="training loss (smoothed)")
+    left.plot([h["step"] for h in trained], [h["loss"] for h in trained], label="training loss (smoothed)")
     left.set_xlabel("step")
     left.set_ylabel("loss")
     left.legend()
-    right.plot(steps, [h["accuracy"] for h in history], label="training accuracy (hard negatives)")
+    right.plot([h["step"] for h in trained], [h["accuracy"] for h in trained], label="training accuracy (hard negatives)")
     val = [(h["step"], h["val_accuracy"], h["val_fpr95"]) for h in history if "val_accuracy" in h]
     if val:
         right.plot([v[0] for v in val], [v[1] for v in val], "o-", label="held-out accuracy (hard negatives)")
@@ -437,6 +450,11 @@ def train(
         _init_tower(model, settings.init_tower, log)
     if settings.init_weights is not None and not resume:
         _init_weights(model, settings.init_weights, log)
+    # What the run trains on, kept in its checkpoint: a resume must continue the same run, or the
+    # weights' record would name frames that are not all the frames they saw.
+    provenance = {"data": Path(data).resolve().name, "frames": [frame_ids.start, frame_ids.stop, frame_ids.step], "patch_settings": asdict(patch_settings)}
+    # Before the frames and tracks (minutes): a missing, corrupt or foreign checkpoint fails at once.
+    state = _read_checkpoint(checkpoint, spec, provenance, device) if resume else None
     frames = load_frames(data, frame_ids, depth_scale=depth_scale)
     log(f"frames: {len(frames.frame_ids)} from {data} ({_range_text(frame_ids)})")
     train_tracks, val_tracks = _split(build_tracks(frames, settings, patch_settings, spec.views, log), settings)
@@ -457,12 +475,7 @@ def train(
     step = 0
     history: list[dict[str, float]] = []
     trained_seconds = 0.0
-    if resume:
-        if not checkpoint.is_file():
-            raise FileNotFoundError(f"resume: no checkpoint {str(checkpoint)!r}")
-        state = torch.load(checkpoint, map_location=device, weights_only=False)
-        if state["spec"] != spec.to_dict():
-            raise ValueError(f"resume: the checkpoint is of model {state['spec']}, not {spec.to_dict()}")
+    if state is not None:
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -482,7 +495,7 @@ def train(
                 "spec": spec.to_dict(), "model": model.state_dict(), "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(), "step": step, "history": history,
                 "trained_seconds": trained_seconds + time.monotonic() - started,
-                "rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "rng": sampler.rng.bit_generator.state, "torch_rng": torch.get_rng_state(), **provenance,
             },
             checkpoint,
         )  # fmt: skip
@@ -530,6 +543,32 @@ def train(
     metadata = _write_weights(out, model, spec, patch_settings, settings, data, frame_ids, step, trained_seconds + time.monotonic() - started,
                               {**smoothed, **final}, len(train_tracks.points), len(val_tracks.points), device, log, whitening)
     return metadata
+
+
+_CHECKPOINT_KEYS = ("spec", "model", "optimizer", "scheduler", "step", "history", "trained_seconds", "rng", "torch_rng")
+
+
+def _read_checkpoint(checkpoint: Path, spec: ModelSpec, provenance: dict[str, Any], device: str) -> dict[str, Any]:
+    """The checkpoint a resume continues from, checked against this run's model and provenance."""
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"resume: no checkpoint {str(checkpoint)!r}")
+    try:
+        state = torch.load(checkpoint, map_location=device, weights_only=False)
+    except Exception as error:
+        raise ValueError(f"resume: {str(checkpoint)!r} is not a readable checkpoint ({type(error).__name__}: {error})") from None
+    missing = [key for key in _CHECKPOINT_KEYS if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise ValueError(f"resume: {str(checkpoint)!r} is not a training checkpoint (it lacks {', '.join(missing)})")
+    if state["spec"] != spec.to_dict():
+        raise ValueError(f"resume: the checkpoint is of model {state['spec']}, not {spec.to_dict()}")
+    # Checkpoints written before the provenance was kept carry none of it: nothing to compare.
+    for key, value in provenance.items():
+        if key in state and state[key] != value:
+            raise ValueError(
+                f"resume: the checkpoint's run has {key} {state[key]}, this command {value}; resume with the run's own "
+                "--data, --frames and patch settings, or start a new --out"
+            )
+    return state
 
 
 def _range_text(frame_ids: range) -> str:
@@ -597,7 +636,6 @@ def _write_weights(
         blob["whitening"] = whitening
         metadata["whitening"] = _whitening_record(whitening)
     _atomic_save(blob, out)
-    with open(out.with_name(out.stem + ".json"), "w") as handle:
-        json.dump(metadata, handle, indent=2)
+    _atomic_write_json(metadata, out.with_name(out.stem + ".json"))
     log(f"wrote {out} after {step} steps ({seconds / 60:.1f} min): {metadata['training']['final']}")
     return metadata

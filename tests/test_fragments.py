@@ -220,8 +220,15 @@ def test_unreadable_images(tmp_path: Path) -> None:
     sequence = RGBDSequence.open(folder)
     with pytest.raises(InvalidInputError, match=r"depth: cannot read image .*frame-000601\.depth\.png"):
         sequence.depth(601)
-    with pytest.raises(InvalidInputError, match=r"color: cannot read image .*frame-000602\.color\.jpg"):
+    with pytest.raises(InvalidInputError, match=r"color: .*frame-000602\.color\.jpg' is a truncated JPEG"):
         sequence.color(602)
+    # Cut copies: Open3D would decode what is there and return the rest as zeros, with no error.
+    for name, what in (("frame-000600.depth.png", "depth"), ("frame-000600.color.jpg", "color")):
+        data = (folder / name).read_bytes()
+        (folder / name).write_bytes(data[: len(data) // 2])
+        with pytest.raises(InvalidInputError, match=rf"{what}: .*{name.replace('.', '[.]')}' is a truncated (PNG|JPEG)"):
+            sequence.depth(600) if what == "depth" else sequence.color(600)
+        (folder / name).write_bytes(data)
     # An 8-bit image where 16-bit depth is expected.
     shutil.copy(folder / "frame-000600.color.jpg", tmp_path / "c.jpg")
     import open3d as o3d
@@ -334,6 +341,20 @@ def test_fusion_gives_the_same_array_every_time(tmp_path: Path) -> None:
         np.testing.assert_array_equal(other.colors, builds[0].colors)
     points = builds[0].points
     assert len(points) > 1000 and (np.diff(points[:, 0]) >= 0).all()
+
+
+def test_a_frame_without_depth_in_range_adds_nothing(tmp_path: Path) -> None:
+    # A sensor dropout (all-zero depth) is skipped, not an abort inside Open3D's fusion; when no
+    # frame has depth in range the error says so.
+    import open3d as o3d
+
+    folder = copy_frames(tmp_path, range(600, 603))
+    empty = np.zeros_like(np.asarray(o3d.io.read_image(str(folder / "frame-000601.depth.png"))))
+    o3d.io.write_image(str(folder / "frame-000601.depth.png"), o3d.geometry.Image(empty))
+    fragment = build_fragment(folder, (600, 603), cache=False)
+    assert len(fragment.points) > 1000
+    with pytest.raises(InvalidInputError, match="frames: fusing frames 600..602 .* gave no points .*depth_max 0.01"):
+        build_fragment(folder, (600, 603), depth_max=0.01, cache=False)
 
 
 def test_colour_fusion_round_trip(tmp_path: Path) -> None:

@@ -234,9 +234,20 @@ def test_training_a_few_steps_lowers_the_loss(tmp_path):
     assert mvdesc.Describer(again).whitening is not None and mvdesc.Describer(again).training == whitened.training
     assert main([*args, "--init", str(out), "--out", str(again)]) == 2, "an existing --out is never overwritten"
     assert out.with_name("tiny.curve.png").is_file()
-    # Resuming continues from the checkpoint's step.
-    more = train(data, range(0, 40), out, ModelSpec(dim=32), TrainSettings(**{**settings.__dict__, "steps": 30}), resume=True, progress=False, log=lambda m: None)
+    # Resuming continues from the checkpoint's step, on the run's own frames and patch settings.
+    longer = TrainSettings(**{**settings.__dict__, "steps": 30})
+    more = train(data, range(0, 40), out, ModelSpec(dim=32), longer, patch_settings, resume=True, progress=False, log=lambda m: None)
     assert more["training"]["steps"] == 30
+    # A session with nothing left to train (a finished run resumed) rewrites the same weights and
+    # leaves a checkpoint that still resumes.
+    for _ in range(2):
+        again_meta = train(data, range(0, 40), out, ModelSpec(dim=32), longer, patch_settings, resume=True, progress=False, log=lambda m: None)
+        assert again_meta["training"]["steps"] == 30
+    # Other frames or patch settings are another run: the record would lie about the frames seen.
+    with pytest.raises(ValueError, match=r"resume: the checkpoint's run has frames \[0, 40, 1\], this command \[0, 30, 1\]"):
+        train(data, range(0, 30), out, ModelSpec(dim=32), longer, patch_settings, resume=True, progress=False, log=lambda m: None)
+    with pytest.raises(ValueError, match="resume: the checkpoint's run has patch_settings"):
+        train(data, range(0, 40), out, ModelSpec(dim=32), longer, resume=True, progress=False, log=lambda m: None)
     described = mvdesc.Describer(out).describe_patches(torch.rand(4, 3, 32, 32) * 255)
     assert described.shape == (4, 32)
     # --init: a run started from these weights starts from every one of them.
@@ -403,8 +414,10 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "--data: no such folder" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train-mvdesc", "--data", str(tmp_path), "--frames", "10:5", "--out", str(tmp_path / "w.pt")])
-    # A wrong --init-tower fails before any frame is read (tmp_path holds no frames at all).
-    base = ["train-mvdesc", "--data", str(tmp_path), "--frames", "0:10", "--quiet"]
+    # A wrong --init-tower fails before any frame is read (the folder holds no frames at all).
+    empty = tmp_path / "seq"
+    empty.mkdir()
+    base = ["train-mvdesc", "--data", str(empty), "--frames", "0:10", "--quiet"]
     assert main([*base, "--out", str(tmp_path / "a.pt"), "--tower", "tfeat", "--init-tower", str(tmp_path / "none.params")]) == 2
     assert "init_tower: no such file" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "b.pt"), "--tower", "light", "--init-tower", str(cloud)]) == 2
@@ -436,6 +449,28 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     main(["train-mvdesc", "--data", str(held_out), "--frames", "500:700", "--out", str(tmp_path / "j.pt"), "--quiet", "--allow-evaluation-frames"])
     assert "held-out frames" not in capsys.readouterr().err  # past the guard (then no frames to read)
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
+    # Every file the run would write is checked first: the record beside the weights (OUT.json),
+    # the curve, the --keep-at copies; the weights' own name must end in .pt.
+    assert main([*base, "--out", str(tmp_path / "k.json")]) == 2
+    assert "--out: expected a weights file name ending in .pt" in capsys.readouterr().err
+    (tmp_path / "m.curve.png").write_bytes(b"the user's picture")
+    assert main([*base, "--out", str(tmp_path / "m.pt")]) == 2
+    assert "m.curve.png' exists" in capsys.readouterr().err
+    (tmp_path / "n@5.json").write_text("{}")
+    assert main([*base, "--out", str(tmp_path / "n.pt"), "--steps", "10", "--keep-at", "5"]) == 2
+    assert "n@5.json' exists" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "o.pt"), "--steps", "10", "--keep-at", "0", "11"]) == 2
+    assert "--keep-at: expected steps in 1..10 (--steps), got [0, 11]" in capsys.readouterr().err
+    assert main([*base, "--out", str(empty / "sub" / "p.pt")]) == 2
+    assert "lies inside the --data folder" in capsys.readouterr().err
+    assert (tmp_path / "m.curve.png").read_bytes() == b"the user's picture" and (tmp_path / "n@5.json").read_text() == "{}"
+    # A corrupt or foreign checkpoint is named before any frame is read (the folder holds none).
+    (tmp_path / "q.pt.ckpt").write_bytes(b"garbage")
+    assert main([*base, "--out", str(tmp_path / "q.pt"), "--resume"]) == 2
+    assert "resume: " in (err := capsys.readouterr().err) and "q.pt.ckpt' is not a readable checkpoint" in err
+    torch.save({"spec": {}}, tmp_path / "r.pt.ckpt")
+    assert main([*base, "--out", str(tmp_path / "r.pt"), "--resume"]) == 2
+    assert "r.pt.ckpt' is not a training checkpoint (it lacks model" in capsys.readouterr().err
 
 
 def test_average_precision_and_hpatches_maps():

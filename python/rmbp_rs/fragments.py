@@ -583,6 +583,7 @@ def _fuse(
     K = o3c.Tensor(np.ascontiguousarray(sequence.intrinsics), o3c.float64)
     scale = sequence.depth_scale
     shape: tuple[int, ...] | None = None
+    integrated = 0
     bar = _Progress(len(frame_ids), f"fusing frames {frame_ids[0]}..{frame_ids[-1]}", progress)
     try:
         for frame_id, T in zip(frame_ids, T_first_camera):
@@ -594,6 +595,11 @@ def _fuse(
                     f"depth: {str(sequence.depth_path(frame_id))!r} is {raw.shape[1]}x{raw.shape[0]}, "
                     f"frame {frame_ids[0]}'s depth is {shape[1]}x{shape[0]}"
                 )
+            if not np.any((raw > 0) & (raw <= params.depth_max * scale)):
+                # No depth within range (a sensor dropout, or a depth_max below the scene): the frame
+                # adds nothing, and Open3D would abort on it ("No block is touched").
+                bar.update()
+                continue
             depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(raw)))
             # Open3D's extrinsic maps the volume's frame (here: the first camera) into the camera.
             extrinsic = o3c.Tensor(_inverse(T), o3c.float64)
@@ -611,12 +617,13 @@ def _fuse(
                 grid.integrate(blocks, depth, image, K, K, extrinsic, scale, params.depth_max, _TRUNC_VOXEL_MULTIPLIER)
             else:
                 grid.integrate(blocks, depth, K, extrinsic, scale, params.depth_max, _TRUNC_VOXEL_MULTIPLIER)
+            integrated += 1
             bar.update()
     finally:
         bar.close()
-    # Open3D keeps voxels whose weight is strictly above the threshold, so a fragment of F frames
-    # can use at most F - 1.
-    threshold = min(_WEIGHT_THRESHOLD, float(len(frame_ids) - 1))
+    # Open3D keeps voxels whose weight is strictly above the threshold, so a fragment of F fused
+    # frames can use at most F - 1 (F counts the frames with depth in range).
+    threshold = min(_WEIGHT_THRESHOLD, float(max(integrated, 1) - 1))
     try:
         cloud = grid.extract_point_cloud(weight_threshold=threshold)
     except RuntimeError:

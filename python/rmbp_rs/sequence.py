@@ -55,6 +55,7 @@ def _read_image(path: Path, what: str) -> NDArray[Any]:
     o3d = _open3d()
     if not path.is_file():
         raise InvalidInputError(f"{what}: no such file {str(path)!r}")
+    _check_image_complete(path, what)
     # Open3D reports a failed read as a warning on stdout and an empty image; silence the warning
     # and turn the empty image into an error that names the file.
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
@@ -64,6 +65,27 @@ def _read_image(path: Path, what: str) -> NDArray[Any]:
     if array.dtype == object or array.size == 0:
         raise InvalidInputError(f"{what}: cannot read image {str(path)!r} (corrupt or not a PNG/JPEG)")
     return array
+
+
+# A PNG ends with its IEND chunk, a JPEG with its end-of-image marker. Open3D decodes a truncated
+# file as far as it goes and returns the rest of the image as zeros, without an error (a depth PNG
+# cut to half its size kept 45% of its valid pixels); a missing end is how such a file is told apart.
+_PNG_SIGNATURE, _PNG_END = b"\x89PNG\r\n\x1a\n", b"IEND\xaeB`\x82"
+_JPEG_SIGNATURE, _JPEG_END = b"\xff\xd8", b"\xff\xd9"
+
+
+def _check_image_complete(path: Path, what: str) -> None:
+    """InvalidInputError when a PNG or JPEG file lacks its end (a truncated copy or download)."""
+    try:
+        with open(path, "rb") as handle:
+            head = handle.read(8)
+            handle.seek(max(0, path.stat().st_size - 64))
+            tail = handle.read()
+    except OSError as exc:
+        raise InvalidInputError(f"{what}: cannot read {str(path)!r} ({exc})") from None
+    for signature, end, kind in ((_PNG_SIGNATURE, _PNG_END, "PNG"), (_JPEG_SIGNATURE, _JPEG_END, "JPEG")):
+        if head.startswith(signature) and end not in tail:
+            raise InvalidInputError(f"{what}: {str(path)!r} is a truncated {kind} (no end of image in its last bytes)")
 
 
 def _read_matrix(path: Path, what: str, shape: tuple[int, int]) -> NDArray[np.float64]:
