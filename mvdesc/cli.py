@@ -167,15 +167,6 @@ def run_train(args: argparse.Namespace) -> int:
             )
             return 2
     try:
-        # Fail now, not after the first checkpoint interval, when --out cannot be written.
-        import tempfile
-
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=out.parent).close()
-    except OSError as error:
-        print(f"error: --out: cannot write in {str(out.parent)!r}: {error}", file=sys.stderr)
-        return 2
-    try:
         tower = args.tower if args.tower != "auto" else ("matchnet" if args.device == "cuda" else "light")
         spec = ModelSpec(dim=args.dim, tower=tower, fusion=args.fusion, views=args.views)  # type: ignore[arg-type]
         settings = TrainSettings(
@@ -185,6 +176,16 @@ def run_train(args: argparse.Namespace) -> int:
             init_weights=args.init, points_per_ref=args.points_per_ref, blur=args.blur, pixel_jitter=args.pixel_jitter, whiten_pairs=args.whiten_pairs,
             negative_radius=args.negative_radius,
         )  # fmt: skip
+        # The settings are valid; fail now, not after the first checkpoint interval, when --out
+        # cannot be written (its folder is created only here, so a refused command leaves none).
+        import tempfile
+
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tempfile.TemporaryFile(dir=out.parent).close()
+        except OSError as error:
+            print(f"error: --out: cannot write in {str(out.parent)!r}: {error}", file=sys.stderr)
+            return 2
         if args.whiten_only:
             if args.init is None or args.resume:
                 print("error: --whiten-only: give the weights to whiten as --init (and no --resume)", file=sys.stderr)

@@ -61,6 +61,11 @@ def _read_frame(folder: Path, frame_id: int, depth_scale: float) -> tuple[NDArra
         raise ValueError(f"frames: frame {frame_id} of {str(folder)!r} is unreadable: {error}") from error
     if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"frames: {str(pose_path)!r} is not a finite 4x4 matrix (shape {T.shape})")
+    # A camera pose is rigid: a scaled or sheared matrix would put every point elsewhere, silently.
+    # The tolerance is rmbp_rs.sequence's (7-Scenes poses drift from orthonormal by up to 4e-4).
+    R = T[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-2 or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:
+        raise ValueError(f"frames: {str(pose_path)!r} is not a rigid camera pose (its rotation part is not a rotation, or its last row is not 0 0 0 1)")
     raw = np.where(raw == 65535, 0, raw)
     return gray, (raw.astype(np.float32) / np.float32(depth_scale)), T
 
@@ -77,9 +82,14 @@ def load_frames(
     intrinsics_path = folder / "camera-intrinsics.txt"
     if not intrinsics_path.is_file():
         raise FileNotFoundError(f"frames: no camera-intrinsics.txt in {str(folder)!r}")
-    K = np.loadtxt(intrinsics_path, dtype=np.float64)
+    try:
+        K = np.loadtxt(intrinsics_path, dtype=np.float64)
+    except ValueError as error:
+        raise ValueError(f"frames: {str(intrinsics_path)!r} is not a numeric matrix: {error}") from None
     if K.shape != (3, 3):
         raise ValueError(f"frames: {str(intrinsics_path)!r} is not a 3x3 matrix")
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"frames: {str(intrinsics_path)!r} is not a camera matrix (expected finite values and focal lengths > 0, got {K.tolist()})")
     ids = [int(i) for i in frame_ids]
     if not ids:
         raise ValueError("frame_ids: expected at least one frame")

@@ -116,6 +116,9 @@ def test_fragments_refuses_an_out_dir_inside_the_sequence_or_a_file(sequence, tm
     for out_dir in (tmp_path / "file.txt", tmp_path / "file.txt" / "sub"):
         assert main(["fragments", str(sequence), str(out_dir)]) == 2
         assert "not a folder" in capsys.readouterr().err
+    # '' is no folder (argparse would have read it as '.', the current one).
+    assert main(["fragments", str(sequence), ""]) == 2
+    assert "out_dir: expected a folder path, got ''" in capsys.readouterr().err
     assert _digest(sequence) == before and (tmp_path / "file.txt").read_text() == "mine"
 
 

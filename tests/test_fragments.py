@@ -428,6 +428,12 @@ def test_build_fragments_small(tmp_path: Path) -> None:
         build_fragments(folder, tmp_path / "out2", frames_per_fragment=10, progress=False)
     with pytest.raises(InvalidInputError, match=r"frames: .*reaches outside the sequence"):
         build_fragments(folder, tmp_path / "out3", start=590, progress=False, cache=False)
+    # The output folder: never among the frames, never '' (the current folder), creatable.
+    for bad, message in ((folder / "frags", "lies inside the sequence folder"), ("", "out_dir: expected a folder path, got ''"),
+                         (None, "out_dir: expected a folder path, got None"), ("/proc/no-such/x", "out_dir: cannot create")):
+        with pytest.raises(InvalidInputError, match=message):
+            build_fragments(folder, bad, frames_per_fragment=3, cache=False, progress=False)  # type: ignore[arg-type]
+    assert not (folder / "frags").exists()
 
 
 def test_bad_build_arguments(kitchen: RGBDSequence) -> None:

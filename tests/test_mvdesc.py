@@ -115,6 +115,36 @@ def test_training_gather_cuts_the_patches_grid_sample_cuts(orient):
     assert float((grid - gather).abs().max()) < (0.5 if orient else 0.05), "the two paths differ by more than float rounding"
 
 
+def test_training_frames_refuse_a_bad_camera(tmp_path):
+    # The training reader checks what rmbp_rs.sequence checks: a non-rigid pose, NaN or zero focal
+    # lengths, text in the intrinsics; each names its file.
+    import shutil
+
+    from mvdesc.frames import load_frames
+
+    source = require_data("7scenes-redkitchen")
+    folder = tmp_path / "seq"
+    folder.mkdir()
+    shutil.copy(source / "camera-intrinsics.txt", folder)
+    for suffix in (".color.png", ".color.jpg", ".depth.png", ".pose.txt"):
+        if (source / f"frame-000000{suffix}").is_file():
+            shutil.copy(source / f"frame-000000{suffix}", folder)
+    assert load_frames(folder, [0]).gray.shape[0] == 1
+    pose = np.loadtxt(folder / "frame-000000.pose.txt")
+    np.savetxt(folder / "frame-000000.pose.txt", pose * np.diag([2.0, 2.0, 2.0, 1.0]))
+    with pytest.raises(ValueError, match="frame-000000.pose.txt' is not a rigid camera pose"):
+        load_frames(folder, [0])
+    np.savetxt(folder / "frame-000000.pose.txt", pose)
+    K = np.loadtxt(folder / "camera-intrinsics.txt")
+    for bad in (np.where(np.eye(3, dtype=bool), np.nan, K), K * 0):
+        np.savetxt(folder / "camera-intrinsics.txt", bad)
+        with pytest.raises(ValueError, match="camera-intrinsics.txt' is not a camera matrix"):
+            load_frames(folder, [0])
+    (folder / "camera-intrinsics.txt").write_text("abc 1 2\n")
+    with pytest.raises(ValueError, match="camera-intrinsics.txt' is not a numeric matrix"):
+        load_frames(folder, [0])
+
+
 def test_training_frames_may_skip_frames():
     # --frames START:STOP:STEP: every STEP-th frame (a copy small enough to carry to a GPU machine).
     import argparse
@@ -387,6 +417,13 @@ def test_mvdesc_on_a_bare_cloud_is_a_clear_error():
     cloud = np.random.default_rng(0).uniform(size=(2000, 3))
     with pytest.raises(InvalidInputError, match="needs the RGB-D views"):
         register(cloud, cloud, config=RegistrationConfig(descriptors=DescriptorConfig(kind="mvdesc")))
+    # Both sides are checked before any work (the source's descriptors take seconds): a source
+    # with views and a bare target fail at once, naming the target.
+    from types import SimpleNamespace
+
+    with_views = SimpleNamespace(**dict.fromkeys(("sequence_dir", "frame_ids", "intrinsics", "T_first_camera", "depth_scale")))
+    with pytest.raises(InvalidInputError, match="target: descriptors.kind='mvdesc' needs the RGB-D views"):
+        register(with_views, cloud, config=RegistrationConfig(descriptors=DescriptorConfig(kind="mvdesc+fpfh")))
     with pytest.raises(InvalidInputError, match="kind"):
         DescriptorConfig(kind="mvdesc+sift")
 
@@ -422,8 +459,9 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "init_tower: no such file" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "b.pt"), "--tower", "light", "--init-tower", str(cloud)]) == 2
     assert "TFeat weights fit only tower='tfeat'" in capsys.readouterr().err
-    assert main([*base, "--out", str(tmp_path / "c.pt"), "--blur", "-1"]) == 2
+    assert main([*base, "--out", str(tmp_path / "new" / "c.pt"), "--blur", "-1"]) == 2
     assert "blur: expected a sigma" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists(), "a refused command creates no folder"
     assert main([*base, "--out", str(tmp_path / "c2.pt"), "--negative-radius", "0.5"]) == 2
     assert "negative_radius: expected metres in (0, 0.3)" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "c3.pt"), "--pixel-jitter", "-2"]) == 2

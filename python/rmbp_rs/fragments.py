@@ -759,10 +759,22 @@ def build_fragments(
         raise InvalidInputError(
             f"frames_per_fragment: {frames_per_fragment} is more than the {len(selected)} frames in [{first}, {end})"
         )
+    if not isinstance(out_dir, (str, os.PathLike)) or not str(out_dir):
+        raise InvalidInputError(f"out_dir: expected a folder path, got {out_dir!r}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"out_dir: {str(out)!r} is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
+    # The fragments are never written among the frames they are made of.
+    try:
+        out.resolve().relative_to(seq.folder.resolve())
+    except ValueError:
+        pass
+    else:
+        raise InvalidInputError(f"out_dir: {str(out)!r} lies inside the sequence folder {str(seq.folder)!r}; refusing to write into an input")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InvalidInputError(f"out_dir: cannot create {str(out)!r} ({exc.strerror or exc})") from None
     paths = []
     bar = _Progress(len(runs), f"fragments of {seq.folder.name}", progress)
     try:

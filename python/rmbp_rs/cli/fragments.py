@@ -18,7 +18,7 @@ def add_fragments_command(subparsers: Any) -> argparse.ArgumentParser:
     frag: argparse.ArgumentParser = subparsers.add_parser("fragments", help="fuse an RGB-D sequence into fragments (TSDF)")
     frag.add_argument("sequence_dir", type=Path, help="folder in the 3DMatch / 7-Scenes layout")
     frag.add_argument(
-        "out_dir", type=Path,
+        "out_dir",  # a str: Path('') would read as '.', the current folder
         help="where fragment_000.ply/.json, ... are written (a folder, created with its parents if missing; not inside sequence_dir)",
     )  # fmt: skip
     frag.add_argument("--frames-per-fragment", type=int, default=50, help="consecutive frames per fragment (default 50)")
@@ -42,7 +42,7 @@ def _fragments(args: argparse.Namespace) -> int:
     check_output_folder("out_dir", str(args.out_dir), [("sequence_dir", str(args.sequence_dir))])
     paths = build_fragments(
         args.sequence_dir,
-        args.out_dir,
+        Path(args.out_dir),
         frames_per_fragment=args.frames_per_fragment,
         start=args.start,
         stop=args.stop,

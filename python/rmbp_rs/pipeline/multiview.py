@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from rmbp_rs._core import InvalidInputError
 
-__all__ = ["MVDescExtractor", "describe_fragment", "has_views", "stand_in_for_unseen"]
+__all__ = ["MVDescExtractor", "describe_fragment", "has_views", "require_views", "stand_in_for_unseen"]
 
 _FAR = 100.0
 
@@ -31,6 +31,16 @@ _FAR = 100.0
 def has_views(original: Any) -> bool:
     """Whether `original` carries RGB-D views with poses (a Fragment or anything shaped like one)."""
     return all(hasattr(original, name) for name in ("sequence_dir", "frame_ids", "intrinsics", "T_first_camera", "depth_scale"))
+
+
+def require_views(original: Any, name: str) -> None:
+    """InvalidInputError naming `name` unless `original` carries its RGB-D views (`has_views`)."""
+    if not has_views(original):
+        raise InvalidInputError(
+            f"{name}: descriptors.kind='mvdesc' needs the RGB-D views the cloud was fused from; got a bare "
+            f"{type(original).__name__} with no images. Pass a Fragment (rmbp_rs.fragments.build_fragment, or "
+            "an RGB-D sequence folder with --frames A:B C:D on the command line) or use descriptors.kind='fpfh'"
+        )
 
 
 @functools.lru_cache(maxsize=8)
@@ -57,12 +67,7 @@ def describe_fragment(
     if side not in ("source", "target"):
         raise InvalidInputError(f"side: expected 'source' or 'target', got {side!r}")
     name = side if name is None else name
-    if not has_views(fragment):
-        raise InvalidInputError(
-            f"{name}: descriptors.kind='mvdesc' needs the RGB-D views the cloud was fused from; got a bare "
-            f"{type(fragment).__name__} with no images. Pass a Fragment (rmbp_rs.fragments.build_fragment, or "
-            "an RGB-D sequence folder with --frames A:B C:D on the command line) or use descriptors.kind='fpfh'"
-        )
+    require_views(fragment, name)
     from mvdesc.frames import load_frames
 
     describer = _describer(weights)

@@ -16,7 +16,7 @@ from rmbp_rs.pipeline.clouds import CloudLike, detect_keypoints, downsample, loa
 from rmbp_rs.pipeline.config import RegistrationConfig
 from rmbp_rs.pipeline.descriptors import DescriptorExtractor, compute_descriptor_sets
 from rmbp_rs.pipeline.matching import filter_matches, match, unite_matches
-from rmbp_rs.pipeline.multiview import has_views
+from rmbp_rs.pipeline.multiview import has_views, require_views
 from rmbp_rs.pipeline.refinement import _evaluate, refine
 from rmbp_rs.pipeline.results import RegistrationResult, SolveResult
 from rmbp_rs.pipeline.solver import _rows_in, _runner_up, keypoint_fitness, solve
@@ -66,6 +66,10 @@ def register(
         raise InvalidInputError(f"config: expected a RegistrationConfig, got {type(config).__name__}")
     if descriptors is not None and keypoints is None:
         raise InvalidInputError("keypoints: required with descriptors (row i of each descriptor array describes keypoint i)")
+    if descriptors is None and extractor is None and "mvdesc" in config.descriptors.kinds:
+        # Both sides before any work: describing the source takes seconds, only to fail on the target.
+        require_views(source, "source")
+        require_views(target, "target")
     voxel = config.downsample.voxel_size
     timings: dict[str, float] = {}
     start = time.perf_counter()
