@@ -436,7 +436,33 @@ def test_build_fragments_small(tmp_path: Path) -> None:
     assert not (folder / "frags").exists()
 
 
+def test_fragment_fields_are_checked_by_name(fragment_600: Fragment, tmp_path: Path) -> None:
+    import dataclasses
+
+    f = fragment_600
+    for field, value, message in (
+        ("frame_ids", "01234", "frame_ids: expected a sequence of frame numbers"),
+        ("frame_ids", [0.5, 1.5], "frame_ids: expected whole frame numbers"),
+        ("frame_ids", None, "frame_ids: expected a sequence of frame numbers"),
+        ("points", np.zeros((0, 3)), "points: a fragment needs at least one point"),
+        ("points", [["a", "b", "c"]], "points: expected numbers"),
+        ("intrinsics", np.zeros((3, 3)), "intrinsics: focal lengths must be > 0"),
+        ("sequence_dir", None, "sequence_dir: expected a folder path"),
+    ):
+        with pytest.raises(InvalidInputError, match=message):
+            dataclasses.replace(f, **{field: value})
+    for bad in (None, 3, ""):
+        with pytest.raises(InvalidInputError, match="path: expected a fragment file path"):
+            load_fragment(bad)  # type: ignore[arg-type]
+        with pytest.raises(InvalidInputError, match="path: expected a fragment file path"):
+            save_fragment(f, bad)  # type: ignore[arg-type]
+
+
 def test_bad_build_arguments(kitchen: RGBDSequence) -> None:
+    with pytest.raises(InvalidInputError, match="integrate_color: expected True or False, got 'no'"):
+        build_fragment(kitchen, (600, 602), integrate_color="no", cache=False)  # type: ignore[arg-type]
+    with pytest.raises(InvalidInputError, match="cache_dir: expected a folder path, got 5"):
+        build_fragment(kitchen, (600, 602), cache_dir=5)  # type: ignore[arg-type]
     with pytest.raises(InvalidInputError, match="voxel_size: expected a positive number, got 0"):
         build_fragment(kitchen, (600, 610), voxel_size=0, cache=False)
     with pytest.raises(InvalidInputError, match="depth_max"):

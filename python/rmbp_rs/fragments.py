@@ -65,8 +65,25 @@ _TRUNC_VOXEL_MULTIPLIER = 8.0
 _WEIGHT_THRESHOLD = 3.0
 
 
+def _flag(name: str, value: Any) -> bool:
+    """`value` if it is a bool (a string such as 'no' would otherwise be true)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{name}: expected True or False, got {value!r}")
+    return bool(value)
+
+
+def _folder(name: str, value: Any) -> Path:
+    """`value` as a Path, if it is a non-empty path."""
+    if not isinstance(value, (str, os.PathLike)) or not str(value):
+        raise InvalidInputError(f"{name}: expected a folder path, got {value!r}")
+    return Path(value)
+
+
 def _matrix(name: str, value: Any, shape: tuple[int, ...]) -> NDArray[np.float64]:
-    array = np.array(value, dtype=np.float64, copy=True)
+    try:
+        array = np.array(value, dtype=np.float64, copy=True)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name}: expected numbers of shape {shape}, got {type(value).__name__} {str(value)[:80]}") from None
     if array.shape != shape:
         raise InvalidInputError(f"{name}: expected shape {shape}, got {array.shape}")
     if not np.isfinite(array).all():
@@ -116,12 +133,24 @@ class Fragment:
             if colors.size and (colors.min() < 0 or colors.max() > 1):
                 raise InvalidInputError(f"colors: values must lie in [0, 1], got [{colors.min()}, {colors.max()}]")
             object.__setattr__(self, "colors", colors)
+        if len(points) == 0:
+            raise InvalidInputError("points: a fragment needs at least one point, got shape (0, 3)")
+        if not isinstance(self.sequence_dir, (str, os.PathLike)):
+            raise InvalidInputError(f"sequence_dir: expected a folder path, got {type(self.sequence_dir).__name__}")
         object.__setattr__(self, "sequence_dir", Path(self.sequence_dir))
+        # Whole frame numbers only: a string ("01234") or 0.5 would otherwise be read as frames.
+        if isinstance(self.frame_ids, (str, bytes)) or not hasattr(self.frame_ids, "__iter__"):
+            raise InvalidInputError(f"frame_ids: expected a sequence of frame numbers, got {self.frame_ids!r}")
+        if not all(isinstance(f, (int, np.integer)) and not isinstance(f, bool) for f in self.frame_ids):
+            raise InvalidInputError(f"frame_ids: expected whole frame numbers, got {list(self.frame_ids)[:10]}")
         frame_ids = tuple(int(f) for f in self.frame_ids)
         if not frame_ids:
             raise InvalidInputError("frame_ids: a fragment needs at least one frame, got ()")
         object.__setattr__(self, "frame_ids", frame_ids)
-        object.__setattr__(self, "intrinsics", _matrix("intrinsics", self.intrinsics, (3, 3)))
+        intrinsics = _matrix("intrinsics", self.intrinsics, (3, 3))
+        if intrinsics[0, 0] <= 0 or intrinsics[1, 1] <= 0:
+            raise InvalidInputError(f"intrinsics: focal lengths must be > 0, got fx {intrinsics[0, 0]}, fy {intrinsics[1, 1]}")
+        object.__setattr__(self, "intrinsics", intrinsics)
         poses = _matrix("T_first_camera", self.T_first_camera, (len(frame_ids), 4, 4))
         for k, T in enumerate(poses):
             check_rigid(f"T_first_camera[{k}]", T)
@@ -228,6 +257,8 @@ def fragment_overlap(
 
 def _split_path(path: str | os.PathLike[str]) -> tuple[Path, Path]:
     """(NAME.ply, NAME.json) for NAME, NAME.ply or NAME.json."""
+    if not isinstance(path, (str, os.PathLike)) or not str(path):
+        raise InvalidInputError(f"path: expected a fragment file path, got {path!r}")
     path = Path(path)
     base = path.parent / path.stem if path.suffix in (".ply", ".json") else path
     return base.parent / (base.name + ".ply"), base.parent / (base.name + ".json")
@@ -541,8 +572,8 @@ def fragment_cache_path(
     """The `.ply` path under which `build_fragment` with these arguments caches its fragment
     (whether or not it exists yet); the manifest sits beside it as `.json`."""
     seq = _open_sequence(sequence, depth_scale)
-    params = _Params(_positive("voxel_size", voxel_size), _positive("depth_max", depth_max), bool(integrate_color))
-    directory = default_cache_dir() if cache_dir is None else Path(cache_dir)
+    params = _Params(_positive("voxel_size", voxel_size), _positive("depth_max", depth_max), _flag("integrate_color", integrate_color))
+    directory = default_cache_dir() if cache_dir is None else _folder("cache_dir", cache_dir)
     base = _cache_base(seq, seq.select(frames), params, directory)
     return base.parent / (base.name + ".ply")
 
@@ -668,7 +699,7 @@ def build_fragment(
     `cache_dir` (default `default_cache_dir()`); `progress` shows a per-frame bar on stderr.
     """
     seq = _open_sequence(sequence, depth_scale)
-    params = _Params(_positive("voxel_size", voxel_size), _positive("depth_max", depth_max), bool(integrate_color))
+    params = _Params(_positive("voxel_size", voxel_size), _positive("depth_max", depth_max), _flag("integrate_color", integrate_color))
     if isinstance(block_count, bool) or not isinstance(block_count, (int, np.integer)) or block_count <= 0:
         raise InvalidInputError(f"block_count: expected a positive integer, got {block_count!r}")
     frame_ids = seq.select(frames)
@@ -680,7 +711,7 @@ def build_fragment(
 
     cache_base: Path | None = None
     if cache:
-        directory = default_cache_dir() if cache_dir is None else Path(cache_dir)
+        directory = default_cache_dir() if cache_dir is None else _folder("cache_dir", cache_dir)
         cache_base = _cache_base(seq, frame_ids, params, directory)
         if (cache_base.parent / (cache_base.name + ".json")).is_file():
             try:
