@@ -28,11 +28,18 @@ EVALUATION_SEQUENCE, EVALUATION_FRAMES = "7scenes-redkitchen", range(600, 1000)
 
 
 def _evaluation_frames_used(data: str, frames: range) -> range | None:
-    """The benchmark's held-out frames among `frames` of `data`, or None."""
-    if Path(data).resolve().name != EVALUATION_SEQUENCE:
-        return None
-    used = [f for f in frames if f in EVALUATION_FRAMES]
-    return range(used[0], used[-1] + 1) if used else None
+    """The benchmark's held-out frames among `frames` of `data`, or None. A folder of links (or
+    copies' links) to the evaluation sequence's frames counts too: each frame's depth image is
+    followed to its file, whose folder and number are what the guard compares."""
+    folder = Path(data)
+    used = []
+    for frame_id in frames:
+        depth = (folder / f"frame-{frame_id:06d}.depth.png").resolve()
+        number = depth.name.split(".")[0].removeprefix("frame-")
+        source_id = int(number) if number.isdigit() else frame_id
+        if depth.parent.name == EVALUATION_SEQUENCE and source_id in EVALUATION_FRAMES:
+            used.append(source_id)
+    return range(min(used), max(used) + 1) if used else None
 
 
 def _outputs(out: Path, keep_at: list[int] | tuple[int, ...]) -> list[Path]:

@@ -54,7 +54,7 @@ class TrainSettings:
     continued under new patch settings; the optimiser and the learning-rate schedule start afresh)."""
 
     def __post_init__(self) -> None:
-        for name, low in (("steps", 1), ("batch", 2), ("epoch_steps", 1), ("checkpoint_every", 1), ("ref_stride", 1), ("points_per_ref", 1), ("min_views", 2)):
+        for name, low in (("steps", 1), ("batch", 2), ("epoch_steps", 1), ("checkpoint_every", 1), ("ref_stride", 1), ("points_per_ref", 1), ("min_views", 2), ("seed", 0)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
                 raise ValueError(f"{name}: expected an int >= {low}, got {value!r}")

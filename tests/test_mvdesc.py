@@ -470,6 +470,8 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     assert "--whiten-only: give the weights to whiten as --init" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "e.pt"), "--whiten-only", "--init", str(tmp_path / "none.pt")]) == 2
     assert "no such file" in capsys.readouterr().err
+    assert main([*base, "--out", str(tmp_path / "f0.pt"), "--seed=-1"]) == 2
+    assert "seed: expected an int >= 0, got -1" in capsys.readouterr().err
     assert main([*base, "--out", str(tmp_path / "f.pt"), "--whiten-pairs", "-1"]) == 2
     assert "whiten_pairs: expected an int >= 0" in capsys.readouterr().err
     # Too few pairs for a 32-d whitening fails before any frame is read (tmp_path holds none).
@@ -487,6 +489,14 @@ def test_cli_mvdesc_errors_are_exit_status_2(tmp_path, capsys):
     main(["train-mvdesc", "--data", str(held_out), "--frames", "500:700", "--out", str(tmp_path / "j.pt"), "--quiet", "--allow-evaluation-frames"])
     assert "held-out frames" not in capsys.readouterr().err  # past the guard (then no frames to read)
     assert not list(tmp_path.glob("*.pt*")), "a failed start writes no weights or checkpoint"
+    # A folder of another name whose frames link to held-out ones is refused as well.
+    kitchen = require_data("7scenes-redkitchen")
+    linked = tmp_path / "kitchen"
+    linked.mkdir()
+    for k in range(3):
+        (linked / f"frame-{k:06d}.depth.png").symlink_to(kitchen / f"frame-{650 + k:06d}.depth.png")
+    assert main(["train-mvdesc", "--data", str(linked), "--frames", "0:3", "--out", str(tmp_path / "l.pt"), "--quiet"]) == 2
+    assert "frames 650-652 of 7scenes-redkitchen are the benchmark's held-out frames" in capsys.readouterr().err
     # Every file the run would write is checked first: the record beside the weights (OUT.json),
     # the curve, the --keep-at copies; the weights' own name must end in .pt.
     assert main([*base, "--out", str(tmp_path / "k.json")]) == 2

@@ -790,9 +790,7 @@ def build_fragments(
         raise InvalidInputError(
             f"frames_per_fragment: {frames_per_fragment} is more than the {len(selected)} frames in [{first}, {end})"
         )
-    if not isinstance(out_dir, (str, os.PathLike)) or not str(out_dir):
-        raise InvalidInputError(f"out_dir: expected a folder path, got {out_dir!r}")
-    out = Path(out_dir)
+    out = _folder("out_dir", out_dir)
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"out_dir: {str(out)!r} is not a directory")
     # The fragments are never written among the frames they are made of.
