@@ -5,6 +5,7 @@ SC2-PCR peer against the ground truth."""
 from __future__ import annotations
 
 import json
+import re
 import struct
 from pathlib import Path
 
@@ -89,6 +90,99 @@ def test_correspondence_file_reader(tmp_path, rng):
     (tmp_path / "scaled_gt.txt").write_text("2 0 0 0\n0 2 0 0\n0 0 2 0\n0 0 0 1\n")
     with pytest.raises(InvalidInputError, match="not a rigid"):
         read_correspondence_file(corr, tmp_path / "scaled_gt.txt")
+    (tmp_path / "mirror_gt.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 -1 0\n0 0 0 1\n")
+    with pytest.raises(InvalidInputError, match="not a rigid"):
+        read_correspondence_file(corr, tmp_path / "mirror_gt.txt")
+
+
+def test_a_3dmatch_log_with_a_non_rigid_entry_is_refused(tmp_path):
+    from rmbp_rs.formats import read_3dmatch_log
+
+    for rows, message in (("1.05 0 0 0\n0 1.05 0 0\n0 0 1.05 0\n0 0 0 1", "rotation part is not a rotation"),
+                          ("1 0 0 0\n0 1 0 0\n0 0 -1 0\n0 0 0 1", "rotation part is not a rotation"),
+                          ("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 2", "last row must be"),
+                          ("1 0 0 0\n0 1 0 0\n0 0 1 nan\n0 0 0 1", "non-finite")):
+        (tmp_path / "gt.log").write_text("0 4 5\n" + rows + "\n")
+        with pytest.raises(InvalidInputError, match=f"log: entry 0 4 of .*{message}"):
+            read_3dmatch_log(tmp_path / "gt.log")
+
+
+def test_results_file_keeps_whole_rows_and_the_last_of_a_key(tmp_path):
+    from rmbp_rs.bench.runner import _drop_torn_tail
+
+    results = tmp_path / "results.jsonl"
+    first = {"suite": "speed", "case": "a", "method": "m", "error": "failed"}
+    second = {"suite": "speed", "case": "b", "method": "m", "error": None}
+    results.write_text(json.dumps(first) + "\n" + json.dumps(second))  # a whole last row, no newline
+    _drop_torn_tail(results)
+    assert read_rows(results) == [first, second]
+    # The failed row's rerun replaces it; a torn last line is ignored.
+    rerun = {**first, "error": None}
+    with results.open("a") as stream:
+        stream.write(json.dumps(rerun) + "\n" + '{"suite": "spe')
+    assert read_rows(results) == [second, rerun]
+    results.write_text(json.dumps(first) + "\n{not json}\n" + json.dumps(second) + "\n")
+    with pytest.raises(InvalidInputError, match="line 2 is not a result row"):
+        read_rows(results)
+
+
+def test_report_marks_rows_on_training_frames():
+    from rmbp_rs.bench.report import _on_training_frames
+
+    assert _on_training_frames("7scenes-redkitchen:0:100/50->0")
+    assert _on_training_frames("/data/7scenes-redkitchen:550:650/600->550")
+    assert not _on_training_frames("7scenes-redkitchen:600:1000/650->600")
+    assert not _on_training_frames("3dmatch-redkitchen/4->0") and not _on_training_frames("file:corr.txt")
+
+
+def test_report_names_rows_it_cannot_read(tmp_path, capsys):
+    for row, message in (({"suite": "correspondences", "case": "x", "method": "m"}, "lacks the field 'num_kept'"),
+                         ({"suite": "weird", "case": "x", "method": "m"}, "rows of no suite this harness has .weird")):
+        (tmp_path / "results.jsonl").write_text(json.dumps(row) + "\n")
+        assert main(["bench", "report", str(tmp_path)]) == 2
+        assert re.search(message, capsys.readouterr().err), message
+
+
+def test_bench_never_writes_into_its_inputs_and_names_bad_options(tmp_path, capsys):
+    root = tmp_path / "data"
+    (root / "seq").mkdir(parents=True)
+    speed = ["bench", "speed", "--quick", "--methods", "putative_matches", "--quiet", "--workers", "1"]
+    for argv, message in (
+        ([*speed, "--data-root", str(root), "--out", str(root / "results")], "--out: .* lies inside the input folder .*--data-root"),
+        ([*speed, "--out", ""], "--out: expected a folder path, got ''"),
+        ([*speed, "--data-root", "", "--out", str(tmp_path / "o")], "--data-root: expected a folder, got ''"),
+        (["bench", "outliers", "--data", str(root / "seq"), "--write-match-files", str(root / "seq" / "m"), "--out", str(tmp_path / "o")],
+         "--write-match-files: .* lies inside the input folder"),
+        (["bench", "correspondences", "--methods", "rmbp,bogus", "--out", str(tmp_path / "o")], "--methods: bogus is not a correspondences method"),
+        (["bench", "all", "--methods", "rmbp", "--out", str(tmp_path / "o")], "--methods: names one suite's methods"),
+    ):
+        assert main(argv) == 2, argv
+        assert re.search(message, capsys.readouterr().err), message
+    (tmp_path / "file").write_text("mine")
+    assert main([*speed, "--out", str(tmp_path / "file")]) == 2
+    assert "--out: " in capsys.readouterr().err and (tmp_path / "file").read_text() == "mine"
+    assert not (root / "results").exists() and not (tmp_path / "o").exists() and sorted(p.name for p in root.iterdir()) == ["seq"]
+    # A rerun with other settings would keep the first run's rows as its own: refused.
+    out = tmp_path / "speed"
+    assert main([*speed, "--out", str(out)]) == 0
+    assert main([*speed, "--out", str(out), "--seed", "1"]) == 2
+    assert "holds rows made with seed 0, this run asks for 1" in capsys.readouterr().err
+
+
+def test_bench_training_frame_guard_follows_links(tmp_path):
+    from rmbp_rs.bench.cases import training_frames_used
+
+    kitchen = require_data("7scenes-redkitchen")
+    linked = tmp_path / "kitchen"
+    linked.mkdir()
+    for k in range(3):
+        (linked / f"frame-{k:06d}.depth.png").symlink_to(kitchen / f"frame-{k + 10:06d}.depth.png")
+    assert training_frames_used((f"{linked}:0:3",), data_root=tmp_path) == f"{linked}:0:3"
+    assert training_frames_used((str(linked),), data_root=tmp_path) == str(linked)
+    for k in range(3):
+        (linked / f"frame-{k:06d}.depth.png").unlink()
+        (linked / f"frame-{k:06d}.depth.png").symlink_to(kitchen / f"frame-{k + 700:06d}.depth.png")
+    assert training_frames_used((str(linked),), data_root=tmp_path) is None
 
 
 def test_bench_correspondence_file_runs_ours_and_every_peer(tmp_path, rng, capsys):

@@ -10,6 +10,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rmbp_rs._core import InvalidInputError
+from rmbp_rs.sequence import check_rigid
 
 __all__ = ["format_belief_match_file", "read_3dmatch_log"]
 
@@ -35,6 +36,9 @@ def read_3dmatch_log(path: str | os.PathLike[str]) -> dict[tuple[int, int], NDAr
             raise InvalidInputError(f"log: entry at line {start + 1} of {str(path)!r} is malformed: {' '.join(header)!r}") from None
         if T.shape != (4, 4):
             raise InvalidInputError(f"log: entry {i} {j} of {str(path)!r} is not a 4x4 matrix")
+        # A ground truth that is no rigid motion (scaled, a reflection, NaN) would score every
+        # method against an impossible pose; it is refused here, naming the entry.
+        check_rigid(f"log: entry {i} {j} of {str(path)!r}", T)
         entries[(i, j)] = T
     return entries
 

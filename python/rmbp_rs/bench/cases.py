@@ -18,7 +18,7 @@ import os
 import re
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,12 +179,30 @@ def training_frames_used(specs: tuple[str, ...], *, data_root: Path) -> str | No
     `None`; checked before any fragment is built."""
     for spec in specs:
         folder, frames = _parse_spec(spec, data_root)
-        if folder.resolve().name != TRAINING_SEQUENCE or _is_3dmatch(folder):
+        if _is_3dmatch(folder):
             continue
-        start = frames[0] if frames is not None else 0
-        if start < TRAINING_FRAMES.stop:
+        if folder.resolve().name == TRAINING_SEQUENCE:
+            start = frames[0] if frames is not None else 0
+            if start < TRAINING_FRAMES.stop:
+                return spec
+        elif _links_to_training_frames(folder, frames):
             return spec
     return None
+
+
+def _links_to_training_frames(folder: Path, frames: tuple[int, int] | None) -> bool:
+    """Whether a folder of another name holds links to the training frames: each frame's depth
+    image is followed to its file, whose folder and number are compared."""
+    if frames is not None:
+        ids: Iterable[int] = range(*frames)
+    else:
+        ids = (int(p.name[6:12]) for p in folder.glob("frame-*.depth.png") if p.name[6:12].isdigit())
+    for frame_id in ids:
+        target = (folder / f"frame-{frame_id:06d}.depth.png").resolve()
+        number = target.name.split(".")[0].removeprefix("frame-")
+        if target.parent.name == TRAINING_SEQUENCE and number.isdigit() and int(number) in TRAINING_FRAMES:
+            return True
+    return False
 
 
 def _tuple(T: NDArray[np.float64]) -> tuple[tuple[float, ...], ...]:

@@ -76,7 +76,9 @@ def add_bench_command(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _data_root(given: str | None) -> Path:
-    if given:
+    if given is not None:
+        if not given:
+            raise InvalidInputError("--data-root: expected a folder, got ''")
         return Path(given)
     if os.environ.get("RMBP_DATA"):
         return Path(os.environ["RMBP_DATA"])
@@ -84,6 +86,74 @@ def _data_root(given: str | None) -> Path:
         if candidate.is_dir():
             return candidate.resolve()
     return Path("../shared/data")
+
+
+def _check_outputs(args: argparse.Namespace, root: Path) -> Path:
+    """--out (and --write-match-files) as paths that lie outside every input: the data root, each
+    --data folder and the HPatches folder; checked before any work or folder is made."""
+    from rmbp_rs.cli._outputs import is_inside
+
+    inputs = [("--data-root", str(root))] + [("--data", spec.split(":")[0]) for spec in (args.data or [])]
+    if args.report_dir is not None:
+        inputs.append(("DIR", args.report_dir))
+    for option, given in (("--out", args.out), ("--write-match-files", args.write_match_files)):
+        if given is None:
+            continue
+        if not given:
+            raise InvalidInputError(f"{option}: expected a folder path, got ''")
+        for name, folder in inputs:
+            candidates = [Path(folder), root / folder] if name == "--data" else [Path(folder)]
+            for candidate in candidates:
+                if candidate.is_dir() and is_inside(given, str(candidate)):
+                    raise InvalidInputError(f"{option}: {given!r} lies inside the input folder {str(candidate)!r} ({name}); the harness never writes into its data")
+        if Path(given).exists() and not Path(given).is_dir():
+            raise InvalidInputError(f"{option}: {given!r} is a file, not a folder")
+    return Path(args.out)
+
+
+def _settings(args: argparse.Namespace, root: Path) -> dict[str, Any]:
+    """What a row's figures depend on beyond its (suite, case, method) key."""
+    import hashlib
+
+    def digest(path: str) -> str:
+        return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12]
+
+    return {
+        "voxel_size": args.voxel_size,
+        "seed": args.seed,
+        "data_root": str(root.resolve()),
+        "corr": {corr: [digest(corr), digest(gt)] for corr, gt in zip(args.corr, args.gt)},
+    }
+
+
+def _check_same_settings(out: Path, settings: dict[str, Any]) -> None:
+    """Refuses a rerun into a folder whose rows were made with other settings: its finished rows
+    would be kept and reported as if this run had made them."""
+    from rmbp_rs.bench.runner import read_rows
+
+    if not (out / "results.jsonl").is_file() or not read_rows(out / "results.jsonl"):
+        return
+    earlier = []
+    if (out / "runs.jsonl").is_file():
+        for line in (out / "runs.jsonl").read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(entry, dict) and isinstance(entry.get("settings"), dict):
+                earlier.append(entry["settings"])
+    for before in earlier:
+        for key in ("voxel_size", "seed", "data_root"):
+            if key in before and before[key] != settings[key]:
+                raise InvalidInputError(
+                    f"--out: {str(out)!r} holds rows made with {key} {before[key]!r}, this run asks for {settings[key]!r}; "
+                    "a rerun keeps finished rows, so use another --out (or the same settings)"
+                )
+        for corr, digests in settings["corr"].items():
+            if corr in before.get("corr", {}) and before["corr"][corr] != digests:
+                raise InvalidInputError(
+                    f"--corr: {corr!r} or its --gt changed since {str(out)!r}'s rows of it were made; use another --out"
+                )
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -113,13 +183,19 @@ def run_bench(args: argparse.Namespace) -> int:
         read_correspondence_file(corr, gt)  # a malformed file is a clear error now, not a row per method
     if not (args.voxel_size > 0):
         raise InvalidInputError(f"--voxel-size: expected a positive number, got {args.voxel_size!r}")
+    if args.suite == "all" and args.methods is not None:
+        raise InvalidInputError("--methods: names one suite's methods; with 'all' every suite runs all of its own")
     suites = list(SUITES) if args.suite == "all" else [args.suite]
-    out = Path(args.out)
+    if args.methods is not None:
+        plan(args.suite, [], methods=args.methods, quick=args.quick)  # unknown names fail here, before any folder is made
+    root = _data_root(args.data_root)
+    out = _check_outputs(args, root)
+    settings = _settings(args, root)
+    _check_same_settings(out, settings)
     out.mkdir(parents=True, exist_ok=True)
     # Only the correspondence files were asked for: no pairs to prepare.
     files_only = args.data is None and bool(args.corr) and suites == ["correspondences"]
     needs_pairs = any(s not in ("speed", "hpatches") for s in suites) and not files_only
-    root = _data_root(args.data_root)
     prepared: list[tuple[Any, Path]] = []
     true_counts: dict[str, int] = {}
     if needs_pairs:
@@ -162,11 +238,20 @@ def run_bench(args: argparse.Namespace) -> int:
         "workers": args.workers,
         "backend": args.backend,
         "quick": args.quick,
+        "settings": settings,
         "machine": machine(),
     }
     with (out / "runs.jsonl").open("a", encoding="utf-8") as stream:
         stream.write(json.dumps(run) + "\n")
-    rows = execute(tasks, out, workers=args.workers, backend=args.backend, address=args.address, progress=not args.quiet)
+    # A method named twice, or the same --data twice, is one case: one row each.
+    tasks = list({(t["suite"], t["case"], t["method"]): t for t in reversed(tasks)}.values())[::-1]
+    try:
+        rows = execute(tasks, out, workers=args.workers, backend=args.backend, address=args.address, progress=not args.quiet)
+    except KeyboardInterrupt:
+        from rmbp_rs.bench.runner import read_rows
+
+        print(f"\ninterrupted: {len(read_rows(out / 'results.jsonl'))} rows kept in {str(out)!r}; rerun the same command to continue", file=sys.stderr)
+        return 130
     report = build_report(out)
     failed = sum(1 for row in rows if row.get("error"))
     print(f"rmbp bench: {len(rows)} new rows ({failed} with an error), {len(tasks) - len(rows)} already done; report: {report}")

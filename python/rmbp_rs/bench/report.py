@@ -4,6 +4,7 @@ alone: every figure in the report is a row the harness measured."""
 from __future__ import annotations
 
 import itertools
+import json
 import math
 from collections import defaultdict
 from pathlib import Path
@@ -492,7 +493,8 @@ PROVENANCE = """## What the defaults were tuned on
   the generated rooms before the harness ran it (79 of 90 registered against 78 with the estimate, 78 right of
   81 converged either way). The `ours` rows are therefore not held out from this choice; `ours-far-estimate`
   is the estimate beside them.
-- Where the rows come from (2026-12-18, one machine): `outliers`, `correspondences` and `hpatches` from the run of
+- Where the rows of this project's own `benches/REPORT.md` come from (2026-12-18, one machine; a report of other
+  runs has its commands above instead): `outliers`, `correspondences` and `hpatches` from the run of
   09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
   engine that now lands; `speed` from 14:06-14:11, alone, on that engine (with the input check of coordinates
   above 1e150, which changes no result); `descriptors` computed at 15:42-15:59 and `registration` rerun at 16:38
@@ -532,7 +534,8 @@ PROVENANCE = """## What the defaults were tuned on
   the 2 cm inlier distance given to every method on them follows from it (two residuals under 1 cm each).
 - Held out from every choice but the verdict's thresholds (above): the 9 pairs of 10-30% overlap of
   `7scenes-redkitchen` 600-999 (the 3DLoMatch split), and the structured-outlier sets.
-- `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them.
+- `7scenes-redkitchen` frames 0-599 (MVDesc training data) are never evaluated: the harness refuses them unless
+  `--allow-training-frames` is given, and then this report says so at its top.
 - MVDesc (`descriptors` and `hpatches` rows): every model was trained on `7scenes-redkitchen` frames 0-599
   only. The first model's settings (support radius 0.12 m, centroid-turned patches, the light tower, Adam 1e-3
   for the CPU run, batch 128) were set before any figure on frames 600-999 existed. A dry run of the descriptors
@@ -565,6 +568,28 @@ _SECTIONS: dict[str, Callable[[list[dict[str, Any]], Path], list[str]]] = {
 }
 
 
+def _on_training_frames(case: str) -> bool:
+    """Whether a case name (`7scenes-redkitchen:A:B/...`) reads frames 0-599 of that sequence."""
+    head = case.rsplit("/", 1)[0].split(":")
+    if len(head) != 3 or not head[0].endswith("7scenes-redkitchen") or not head[1].isdigit():
+        return False
+    return int(head[1]) < 600
+
+
+def _read_runs(path: Path) -> list[dict[str, Any]]:
+    """The run records of `runs.jsonl` (one JSON object per line; a damaged line is skipped)."""
+    runs = []
+    if path.is_file():
+        for line in path.read_text(encoding="utf-8").splitlines():
+            try:
+                entry = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            if isinstance(entry, dict):
+                runs.append(entry)
+    return runs
+
+
 def build_report(out_dir: str | Path) -> Path:
     """Writes `OUT/report.md` (and its plots) from the rows in `OUT/results.jsonl`."""
     from rmbp_rs._core import InvalidInputError
@@ -573,26 +598,43 @@ def build_report(out_dir: str | Path) -> Path:
     rows = read_rows(out / "results.jsonl")
     if not rows:
         raise InvalidInputError(f"DIR: {str(out)!r} holds no results.jsonl rows to report")
-    runs = read_rows(out / "runs.jsonl")
+    unknown = sorted({str(r["suite"]) for r in rows} - set(_SECTIONS))
+    if unknown:
+        raise InvalidInputError(f"DIR: {str(out / 'results.jsonl')!r} holds rows of no suite this harness has ({', '.join(unknown)})")
+    runs = _read_runs(out / "runs.jsonl")
     lines = ["# rmbp_rs benchmark report", ""]
-    if runs:
-        last = runs[-1]["machine"]
+    on_training = sorted({str(r["case"]) for r in rows if _on_training_frames(str(r["case"]))})
+    if on_training:
         lines += [
-            f"Machine: {last['cpu']}, {last['cores']} cores, {last['memory_gib']} GiB, {last['system']}, Python {last['python']}.",
-            "",
-            "Versions: " + "; ".join(f"{k} {v}" for k, v in last["versions"].items()),
-            "",
-            "Commands (every run that wrote rows here):",
+            f"**Not a result: {len(on_training)} case(s) read `7scenes-redkitchen` frames 0-599, MVDesc's training data "
+            f"(run with `--allow-training-frames`), e.g. `{on_training[0]}`.**",
             "",
         ]
-        lines += [f"- `{run['command']}` ({run['started']}, {run['workers']} worker(s), backend {run['backend']})" for run in runs]
+    machines = list({json.dumps(run["machine"], sort_keys=True): run["machine"] for run in runs if isinstance(run.get("machine"), dict)}.values())
+    if not machines:
+        lines += ["Machine: not recorded (no runs.jsonl beside the results).", ""]
+    for number, seen in enumerate(machines, start=1):
+        # Rows merged from runs on several machines: each machine is named (the runs list says which ran what).
+        label = "Machine" if len(machines) == 1 else f"Machine {number} of {len(machines)}"
+        lines += [
+            f"{label}: {seen.get('cpu')}, {seen.get('cores')} cores, {seen.get('memory_gib')} GiB, {seen.get('system')}, Python {seen.get('python')}.",
+            "",
+            "Versions: " + "; ".join(f"{k} {v}" for k, v in dict(seen.get("versions") or {}).items()),
+            "",
+        ]
+    if runs:
+        lines += ["Commands (every run that wrote rows here):", ""]
+        lines += [f"- `{run.get('command')}` ({run.get('started')}, {run.get('workers')} worker(s), backend {run.get('backend')})" for run in runs]
         lines.append("")
     lines += PROVENANCE.splitlines() + [""]
     for suite, section in _SECTIONS.items():
         mine = [r for r in rows if r["suite"] == suite]
         if not mine:
             continue
-        lines += section(mine, out)
+        try:
+            lines += section(mine, out)
+        except KeyError as missing:
+            raise InvalidInputError(f"DIR: a {suite} row of {str(out / 'results.jsonl')!r} lacks the field {missing}; it was not written by this harness") from None
         errors = _errors(mine)
         if errors:
             lines += ["Cases that did not run or failed (listed, never dropped):", ""] + errors + [""]

@@ -39,10 +39,10 @@ def _pick(methods: Sequence[str] | None, known: Iterable[str], suite: str) -> li
     known = list(known)
     if methods is None:
         return known
-    chosen = [m for m in methods if m in known]
-    if not chosen:
-        raise InvalidInputError(f"--methods: none of {list(methods)} is a {suite} method; choose from {', '.join(known)}")
-    return chosen
+    unknown = [m for m in methods if m not in known]
+    if unknown:
+        raise InvalidInputError(f"--methods: {', '.join(unknown)} {'is not a' if len(unknown) == 1 else 'are not'} {suite} method{'' if len(unknown) == 1 else 's'}; choose from {', '.join(known)}")
+    return list(dict.fromkeys(methods))
 
 
 def _quick_pairs(pairs: list[tuple[PairSpec, Path]]) -> list[tuple[PairSpec, Path]]:
@@ -142,15 +142,25 @@ def plan(
 
 
 def read_rows(path: Path) -> list[dict[str, Any]]:
-    """The rows of a results file; a torn last line (an interrupted write) is ignored."""
-    rows = []
+    """The rows of a results file, one per (suite, case, method): where a key appears twice (a
+    failed row, then its rerun) the later row stands. A torn last line (an interrupted write) is
+    ignored; a damaged line elsewhere is an error naming it."""
+    by_key: dict[tuple[str, str, str], dict[str, Any]] = {}
     if path.is_file():
-        for line in path.read_text(encoding="utf-8").splitlines():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError:
+        lines = path.read_text(encoding="utf-8").splitlines()
+        for number, line in enumerate(lines, start=1):
+            if not line.strip():
                 continue
-    return rows
+            try:
+                row = json.loads(line)
+                key = _key(row)
+            except (json.JSONDecodeError, KeyError, TypeError):
+                if number == len(lines):
+                    continue
+                raise InvalidInputError(f"{str(path)}: line {number} is not a result row (JSON with suite, case and method): {line[:120]!r}") from None
+            by_key.pop(key, None)
+            by_key[key] = row
+    return list(by_key.values())
 
 
 def _drop_torn_tail(path: Path) -> None:
@@ -160,8 +170,16 @@ def _drop_torn_tail(path: Path) -> None:
         return
     data = path.read_bytes()
     if data and not data.endswith(b"\n"):
-        with path.open("r+b") as stream:
-            stream.truncate(data.rfind(b"\n") + 1)
+        last = data[data.rfind(b"\n") + 1 :]
+        try:
+            json.loads(last)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            with path.open("r+b") as stream:
+                stream.truncate(data.rfind(b"\n") + 1)
+        else:
+            # A whole row that only lacks its newline (a file edited by hand) is kept.
+            with path.open("ab") as stream:
+                stream.write(b"\n")
 
 
 def _key(row: dict[str, Any]) -> tuple[str, str, str]:
@@ -237,7 +255,8 @@ def execute(
     out_dir.mkdir(parents=True, exist_ok=True)
     results = out_dir / "results.jsonl"
     _drop_torn_tail(results)
-    done = {_key(row) for row in read_rows(results)}
+    # A failed row is not done: a rerun (say, after the missing data was added) tries it again.
+    done = {_key(row) for row in read_rows(results) if not row.get("error")}
     todo = [task for task in tasks if _key(task) not in done]
     timed_alone = [task for task in todo if task["suite"] == "speed"]
     shared = [task for task in todo if task["suite"] != "speed"]
@@ -277,7 +296,8 @@ def _run_pool(tasks: list[dict[str, Any]], workers: int, record: Any) -> None:
     threads = max(1, (os.cpu_count() or 1) // workers)
     # spawn, not fork: a forked child would inherit rayon's and OpenMP's thread pools half-made.
     context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_limit_threads, initargs=(threads,)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_limit_threads, initargs=(threads,))
+    try:
         pending = {pool.submit(run_task, task): task for task in tasks}
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -291,6 +311,15 @@ def _run_pool(tasks: list[dict[str, Any]], workers: int, record: Any) -> None:
                     row = empty_row(task)
                     row["error"] = f"worker failed: {type(exc).__name__}: {exc}"
                 record(row)
+    except BaseException:
+        # Ctrl-C (or any failure here): the queued cases are dropped and the running workers
+        # stopped at once, instead of the pool finishing every case first and then discarding it;
+        # the rows already written stay, and a rerun continues from them.
+        for process in list(getattr(pool, "_processes", {}).values()):
+            process.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def _run_ray(tasks: list[dict[str, Any]], workers: int, address: str | None, record: Any) -> None:

@@ -181,7 +181,12 @@ def read_correspondence_file(corr: str | os.PathLike[str], gt: str | os.PathLike
     if len(flat) != 16:
         raise InvalidInputError(f"--gt: {str(gt_path)!r} holds {len(flat)} numbers, expected a 4x4 matrix (16)")
     T = np.array(flat, dtype=np.float64).reshape(4, 4)
-    if not np.isfinite(T).all() or not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3):
+    if (
+        not np.isfinite(T).all()
+        or not np.allclose(T[3], [0, 0, 0, 1])
+        or not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-3)
+        or np.linalg.det(T[:3, :3]) < 0  # a reflection: no rigid motion maps one scan onto the other so
+    ):
         raise InvalidInputError(f"--gt: {str(gt_path)!r} is not a rigid 4x4 transform: {T.tolist()}")
     return matrix[:, :3].copy(), matrix[:, 3:].copy(), T
 
