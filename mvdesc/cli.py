@@ -39,6 +39,9 @@ def _evaluation_frames_used(data: str, frames: range) -> range | None:
         source_id = int(number) if number.isdigit() else frame_id
         if depth.parent.name == EVALUATION_SEQUENCE and source_id in EVALUATION_FRAMES:
             used.append(source_id)
+        elif folder.resolve().name == EVALUATION_SEQUENCE and frame_id in EVALUATION_FRAMES:
+            # The folder itself is the sequence, whatever its frames link to (a content store).
+            used.append(frame_id)
     return range(min(used), max(used) + 1) if used else None
 
 

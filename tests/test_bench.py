@@ -162,11 +162,22 @@ def test_bench_never_writes_into_its_inputs_and_names_bad_options(tmp_path, caps
     assert main([*speed, "--out", str(tmp_path / "file")]) == 2
     assert "--out: " in capsys.readouterr().err and (tmp_path / "file").read_text() == "mine"
     assert not (root / "results").exists() and not (tmp_path / "o").exists() and sorted(p.name for p in root.iterdir()) == ["seq"]
-    # A rerun with other settings would keep the first run's rows as its own: refused.
+    # A rerun with settings its finished rows were not made with would keep them as its own:
+    # refused; a setting the suite does not use (the outliers' seed, for speed) changes nothing.
     out = tmp_path / "speed"
     assert main([*speed, "--out", str(out)]) == 0
-    assert main([*speed, "--out", str(out), "--seed", "1"]) == 2
-    assert "holds rows made with seed 0, this run asks for 1" in capsys.readouterr().err
+    assert main([*speed, "--out", str(out), "--seed", "1"]) == 0
+    rng = np.random.default_rng(3)
+    p, q, _, T = _synthetic_correspondences(rng, 200, 0.3)
+    corr, gt = _write_corr(tmp_path, p, q, T)
+    files = ["bench", "correspondences", "--methods", "mutual", "--corr", str(corr), "--gt", str(gt), "--out", str(out), "--quiet", "--workers", "1"]
+    assert main(files) == 0
+    capsys.readouterr()
+    T2 = T.copy()
+    T2[0, 3] += 0.5
+    gt.write_text("\n".join(" ".join(repr(v) for v in row) for row in T2.tolist()) + "\n")
+    assert main(files) == 2
+    assert "holds a finished row of correspondences / file:" in (err := capsys.readouterr().err) and "--corr/--gt" in err, err
 
 
 def test_bench_training_frame_guard_follows_links(tmp_path):

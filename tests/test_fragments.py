@@ -451,6 +451,9 @@ def test_fragment_fields_are_checked_by_name(fragment_600: Fragment, tmp_path: P
     ):
         with pytest.raises(InvalidInputError, match=message):
             dataclasses.replace(f, **{field: value})
+    # Any iterable of whole numbers stands, an iterator too (read once).
+    assert dataclasses.replace(f, frame_ids=iter(f.frame_ids)).frame_ids == f.frame_ids
+    assert dataclasses.replace(f, frame_ids=np.asarray(f.frame_ids, dtype=np.int32)).frame_ids == f.frame_ids
     for bad in (None, 3, ""):
         with pytest.raises(InvalidInputError, match="path: expected a fragment file path"):
             load_fragment(bad)  # type: ignore[arg-type]

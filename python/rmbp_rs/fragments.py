@@ -141,9 +141,10 @@ class Fragment:
         # Whole frame numbers only: a string ("01234") or 0.5 would otherwise be read as frames.
         if isinstance(self.frame_ids, (str, bytes)) or not hasattr(self.frame_ids, "__iter__"):
             raise InvalidInputError(f"frame_ids: expected a sequence of frame numbers, got {self.frame_ids!r}")
-        if not all(isinstance(f, (int, np.integer)) and not isinstance(f, bool) for f in self.frame_ids):
-            raise InvalidInputError(f"frame_ids: expected whole frame numbers, got {list(self.frame_ids)[:10]}")
-        frame_ids = tuple(int(f) for f in self.frame_ids)
+        given = tuple(self.frame_ids)  # read once: an iterator would be spent by a second pass
+        if not all(isinstance(f, (int, np.integer)) and not isinstance(f, bool) for f in given):
+            raise InvalidInputError(f"frame_ids: expected whole frame numbers, got {[str(f) for f in given[:10]]}")
+        frame_ids = tuple(int(f) for f in given)
         if not frame_ids:
             raise InvalidInputError("frame_ids: a fragment needs at least one frame, got ()")
         object.__setattr__(self, "frame_ids", frame_ids)

@@ -79,13 +79,13 @@ def _check_image_complete(path: Path, what: str) -> None:
     try:
         with open(path, "rb") as handle:
             head = handle.read(8)
-            handle.seek(max(0, path.stat().st_size - 64))
+            handle.seek(max(0, path.stat().st_size - 1024))
             tail = handle.read()
     except OSError as exc:
         raise InvalidInputError(f"{what}: cannot read {str(path)!r} ({exc})") from None
     for signature, end, kind in ((_PNG_SIGNATURE, _PNG_END, "PNG"), (_JPEG_SIGNATURE, _JPEG_END, "JPEG")):
         if head.startswith(signature) and end not in tail:
-            raise InvalidInputError(f"{what}: {str(path)!r} is a truncated {kind} (no end of image in its last bytes)")
+            raise InvalidInputError(f"{what}: {str(path)!r} is a truncated {kind} (no end of image in its last kilobyte)")
 
 
 def _read_matrix(path: Path, what: str, shape: tuple[int, int]) -> NDArray[np.float64]:

@@ -93,7 +93,8 @@ def _check_outputs(args: argparse.Namespace, root: Path) -> Path:
     --data folder and the HPatches folder; checked before any work or folder is made."""
     from rmbp_rs.cli._outputs import is_inside
 
-    inputs = [("--data-root", str(root))] + [("--data", spec.split(":")[0]) for spec in (args.data or [])]
+    root_named = "--data-root" if args.data_root is not None else ("$RMBP_DATA" if os.environ.get("RMBP_DATA") else "the default data root")
+    inputs = [(root_named, str(root))] + [("--data", spec.split(":")[0]) for spec in (args.data or [])]
     if args.report_dir is not None:
         inputs.append(("DIR", args.report_dir))
     for option, given in (("--out", args.out), ("--write-match-files", args.write_match_files)):
@@ -111,49 +112,20 @@ def _check_outputs(args: argparse.Namespace, root: Path) -> Path:
     return Path(args.out)
 
 
-def _settings(args: argparse.Namespace, root: Path) -> dict[str, Any]:
-    """What a row's figures depend on beyond its (suite, case, method) key."""
+def _task_settings(task: dict[str, Any], args: argparse.Namespace) -> dict[str, Any]:
+    """What a task's figures depend on beyond its (suite, case, method) key, by the option that
+    sets it: a finished row made with other values is not this run's row."""
     import hashlib
 
-    def digest(path: str) -> str:
-        return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12]
-
-    return {
-        "voxel_size": args.voxel_size,
-        "seed": args.seed,
-        "data_root": str(root.resolve()),
-        "corr": {corr: [digest(corr), digest(gt)] for corr, gt in zip(args.corr, args.gt)},
-    }
-
-
-def _check_same_settings(out: Path, settings: dict[str, Any]) -> None:
-    """Refuses a rerun into a folder whose rows were made with other settings: its finished rows
-    would be kept and reported as if this run had made them."""
-    from rmbp_rs.bench.runner import read_rows
-
-    if not (out / "results.jsonl").is_file() or not read_rows(out / "results.jsonl"):
-        return
-    earlier = []
-    if (out / "runs.jsonl").is_file():
-        for line in (out / "runs.jsonl").read_text(encoding="utf-8").splitlines():
-            try:
-                entry = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(entry, dict) and isinstance(entry.get("settings"), dict):
-                earlier.append(entry["settings"])
-    for before in earlier:
-        for key in ("voxel_size", "seed", "data_root"):
-            if key in before and before[key] != settings[key]:
-                raise InvalidInputError(
-                    f"--out: {str(out)!r} holds rows made with {key} {before[key]!r}, this run asks for {settings[key]!r}; "
-                    "a rerun keeps finished rows, so use another --out (or the same settings)"
-                )
-        for corr, digests in settings["corr"].items():
-            if corr in before.get("corr", {}) and before["corr"][corr] != digests:
-                raise InvalidInputError(
-                    f"--corr: {corr!r} or its --gt changed since {str(out)!r}'s rows of it were made; use another --out"
-                )
+    settings: dict[str, Any] = {}
+    spec = task.get("input", {})
+    if spec.get("kind") == "file":
+        settings["--corr/--gt"] = [hashlib.sha1(Path(path).read_bytes()).hexdigest()[:12] for path in (spec["corr"], spec["gt"])]
+    elif task["suite"] not in ("speed", "hpatches"):
+        settings["--voxel-size"] = args.voxel_size
+    if task["suite"] == "outliers":
+        settings["--seed"] = args.seed
+    return settings
 
 
 def run_bench(args: argparse.Namespace) -> int:
@@ -190,8 +162,6 @@ def run_bench(args: argparse.Namespace) -> int:
         plan(args.suite, [], methods=args.methods, quick=args.quick)  # unknown names fail here, before any folder is made
     root = _data_root(args.data_root)
     out = _check_outputs(args, root)
-    settings = _settings(args, root)
-    _check_same_settings(out, settings)
     out.mkdir(parents=True, exist_ok=True)
     # Only the correspondence files were asked for: no pairs to prepare.
     files_only = args.data is None and bool(args.corr) and suites == ["correspondences"]
@@ -238,13 +208,14 @@ def run_bench(args: argparse.Namespace) -> int:
         "workers": args.workers,
         "backend": args.backend,
         "quick": args.quick,
-        "settings": settings,
         "machine": machine(),
     }
     with (out / "runs.jsonl").open("a", encoding="utf-8") as stream:
         stream.write(json.dumps(run) + "\n")
     # A method named twice, or the same --data twice, is one case: one row each.
     tasks = list({(t["suite"], t["case"], t["method"]): t for t in reversed(tasks)}.values())[::-1]
+    for task in tasks:
+        task["settings"] = _task_settings(task, args)
     try:
         rows = execute(tasks, out, workers=args.workers, backend=args.backend, address=args.address, progress=not args.quiet)
     except KeyboardInterrupt:

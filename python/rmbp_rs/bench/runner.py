@@ -256,8 +256,20 @@ def execute(
     results = out_dir / "results.jsonl"
     _drop_torn_tail(results)
     # A failed row is not done: a rerun (say, after the missing data was added) tries it again.
-    done = {_key(row) for row in read_rows(results) if not row.get("error")}
+    done = {_key(row): row for row in read_rows(results) if not row.get("error")}
+    for task in tasks:
+        before = done.get(_key(task), {}).get("settings")
+        if before is not None and "settings" in task and before != task["settings"]:
+            changed = sorted(k for k in set(before) | set(task["settings"]) if before.get(k) != task["settings"].get(k))
+            raise InvalidInputError(
+                f"--out: {str(out_dir)!r} holds a finished row of {' / '.join(_key(task))} made with "
+                + ", ".join(f"{k} {before.get(k)!r}" for k in changed)
+                + "; this run asks for "
+                + ", ".join(f"{k} {task['settings'].get(k)!r}" for k in changed)
+                + ". A rerun keeps finished rows, so use another --out (or the same settings)"
+            )
     todo = [task for task in tasks if _key(task) not in done]
+    settings_of = {_key(task): task.get("settings") for task in tasks}
     timed_alone = [task for task in todo if task["suite"] == "speed"]
     shared = [task for task in todo if task["suite"] != "speed"]
     bar = _Progress(len(todo), progress)
@@ -266,6 +278,8 @@ def execute(
     with results.open("a", encoding="utf-8") as stream:
 
         def record(row: dict[str, Any]) -> None:
+            if settings_of.get(_key(row)) is not None:
+                row["settings"] = settings_of[_key(row)]
             stream.write(json.dumps(row, default=_jsonable) + "\n")
             stream.flush()
             rows.append(row)
