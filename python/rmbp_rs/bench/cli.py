@@ -179,6 +179,12 @@ def run_bench(args: argparse.Namespace) -> int:
         pairs = discover_pairs(specs, data_root=root)
         if not pairs:
             raise InvalidInputError(f"--data: {list(specs)} hold no pair with ground-truth overlap above 10%")
+        if args.quick:
+            # Only the pairs the quick subset will use are prepared (one pair can take a minute);
+            # `plan` picks the same ones again from them.
+            from rmbp_rs.bench.runner import _quick_pairs
+
+            pairs = [spec for spec, _ in _quick_pairs([(spec, None) for spec in pairs])]  # type: ignore[misc]
         for number, pair in enumerate(pairs, start=1):
             if not args.quiet:
                 print(f"[prepare {number}/{len(pairs)}] {pair.name} ({pair.split}, overlap {pair.overlap:.2f})", file=sys.stderr, flush=True)
