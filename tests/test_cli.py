@@ -146,6 +146,23 @@ def test_match_file_round_trip_is_exact(tmp_path):
     assert np.array_equal(back.points_source, p) and np.array_equal(back.points_target, q) and np.array_equal(back.values, values)
 
 
+@pytest.mark.parametrize(
+    "points_source,points_target,values,match",
+    [
+        # 12 numbers read as 4 points of 3 would have been written without a word.
+        (np.arange(12.0).reshape(6, 2), np.arange(12.0).reshape(6, 2), np.full(4, 0.5), r"points_source: expected shape \(N, 3\)"),
+        (np.full((4, 3), np.nan), np.zeros((4, 3)), np.full(4, 0.5), "points_source: non-finite value .*nan"),
+        (np.zeros((4, 3)), np.zeros((5, 3)), np.full(4, 0.5), r"points_target: expected shape \(4, 3\)"),
+        (np.zeros((2, 3)), np.zeros((2, 3)), np.array([7.0, -3.0]), r"values: value .*7.0.* outside \[0.0, 1.0\]"),
+        (np.zeros((2, 3)), np.zeros((2, 3)), np.full(3, 0.5), r"values: expected shape \(2,\)"),
+    ],
+)
+def test_match_file_writer_refuses_what_the_reader_or_filter_would(tmp_path, points_source, points_target, values, match):
+    with pytest.raises(rmbp_rs.InvalidInputError, match=match):
+        write_match_file(tmp_path / "m.txt", points_source, points_target, values)
+    assert not (tmp_path / "m.txt").exists()
+
+
 def test_match_file_errors_give_the_line_in_the_file(tmp_path):
     path = tmp_path / "gaps.txt"
     path.write_text("2\n\n0 0 0 1 1 1 0.5\n\n0 0 0 1 1\n")

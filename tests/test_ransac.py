@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -129,6 +132,22 @@ def test_several_distinct_hypotheses_include_a_weaker_true_motion(rng):
     assert len(single.hypotheses) == 1
 
 
+def test_any_distance_and_weight_scale(rng):
+    # A distance far beyond the clouds counts every match (above about 6.7e80 it counted none),
+    # and weights near 1e305 sample as weights of 1 do (their sum overflowed to infinity).
+    p = rng.uniform(0, 1, (20, 3))
+    for distance in (1e30, 1e100, 1e300):
+        assert rmbp_rs.ransac(p, p + [0.1, 0, 0], max_correspondence_distance=distance).num_inliers == 20
+    p, q = rng.uniform(0, 1, (5000, 3)), rng.uniform(0, 1, (5000, 3))
+    q[-100:] = p[-100:] + [0.1, 0, 0]
+    one = rmbp_rs.ransac(p, q, max_correspondence_distance=0.01, sampling_weights=np.full(5000, 1.0))
+    huge = rmbp_rs.ransac(p, q, max_correspondence_distance=0.01, sampling_weights=np.full(5000, 2.0**1000))
+    assert one.num_inliers == 100 and np.array_equal(one.T_target_source, huge.T_target_source)
+    assert rmbp_rs.ransac(p, q, max_correspondence_distance=0.01, sampling_weights=np.full(5000, 1e305)).num_inliers == 100
+    with pytest.raises(rmbp_rs.InvalidInputError, match="max_correspondence_distance: expected a positive number below 1.8e308"):
+        rmbp_rs.ransac(p, q, max_correspondence_distance=10**400)
+
+
 def test_no_consensus_is_reported_not_hidden(rng):
     # Three collinear correspondences: no rigid transform is determined.
     source = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
@@ -170,3 +189,45 @@ def test_bad_input_names_the_argument(kwargs, match):
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(rmbp_rs.InvalidInputError, match=f"RansacConfig.{field}"):
         rmbp_rs.RansacConfig(**{field: value})
+
+
+_INTERRUPTED_CALLS = r"""
+import os, signal, sys, threading, time
+import numpy as np
+import rmbp_rs
+
+rng = np.random.default_rng(0)
+p, q = rng.uniform(0, 1, (20000, 3)), rng.uniform(0, 1, (20000, 3))
+calls = {
+    # Pure noise with confidence 1: a billion hypotheses, hours of work, unless stopped.
+    "ransac": lambda: rmbp_rs.ransac(p, q, max_correspondence_distance=0.01,
+                                     config=rmbp_rs.RansacConfig(max_iterations=10**9, confidence=1.0, edge_length_ratio=None)),
+    # 200k x 200k descriptors: over a minute of work here, unless stopped.
+    "putative_matches": lambda: rmbp_rs.putative_matches(rng.random((200000, 32), dtype=np.float32), rng.random((200000, 32), dtype=np.float32)),
+}
+for name, call in calls.items():
+    threading.Timer(0.5, lambda: os.kill(os.getpid(), signal.SIGINT)).start()
+    start = time.perf_counter()
+    try:
+        call()
+        print(name, "not interrupted")
+    except KeyboardInterrupt:
+        print(name, "interrupted after", round(time.perf_counter() - start, 3))
+# The engine works on after an interrupt (the stop request is cleared).
+found = rmbp_rs.ransac(p[:200], p[:200] + [0.1, 0.0, 0.0], max_correspondence_distance=0.01)
+print("after", found.num_inliers)
+"""
+
+
+def test_ctrl_c_stops_a_long_engine_call():
+    # The engine runs without the GIL, so Python could only raise KeyboardInterrupt once a call
+    # returned (58 s after Ctrl-C for a 10M-hypothesis RANSAC). In a child process with a time
+    # limit, so that a call that ignores the interrupt fails this test instead of hanging it.
+    done = subprocess.run([sys.executable, "-c", _INTERRUPTED_CALLS], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = dict(line.split(" ", 1) for line in done.stdout.splitlines())
+    for name in ("ransac", "putative_matches"):
+        assert lines[name].startswith("interrupted after"), done.stdout
+        assert float(lines[name].split()[-1]) < 20, done.stdout  # uninterrupted: hours, over a minute
+    assert lines["after"] == "200"
+    assert "panicked" not in done.stderr

@@ -104,6 +104,10 @@ def test_duplicate_points_do_not_cost_recall():
         ((np.zeros((5, 3)), np.zeros((5, 3)), np.full(4, 0.5)), "prior"),
         # Squared distances would overflow: a filter on infinities kept nothing without a word.
         ((np.zeros((5, 3)), np.full((5, 3), -1e160)), "points_target: -1e160 .*at most 1e150"),
+        # ... or leave the normal doubles: beliefs moved by up to 0.33 at 1e-155.
+        ((np.random.default_rng(0).random((5, 3)) * 1e-155, np.ones((5, 3))), "points_source: .*e-15[56] .*at least 1e-150"),
+        # float16 would be widened in silence (and long double narrowed).
+        ((np.zeros((5, 3), np.float16), np.zeros((5, 3))), "points_source.*float16"),
     ],
 )
 def test_bad_input_names_the_argument(arguments, match):
@@ -123,3 +127,21 @@ def test_k_must_be_below_the_match_count():
 def test_bad_config_names_the_field(field, value):
     with pytest.raises(rmbp_rs.InvalidInputError, match=f"RMBPConfig.{field}"):
         rmbp_rs.RMBPConfig(**{field: value})
+
+
+@pytest.mark.parametrize("field", ["max_iterations", "max_compatible", "cascade_min_matches", "refine_rounds", "far_sample_rank"])
+def test_counts_beyond_64_bits_name_the_field(field):
+    # They failed inside the call with "failed to extract field RmbpOptions...", naming no value.
+    with pytest.raises(rmbp_rs.InvalidInputError, match=rf"RMBPConfig.{field}: expected an int <= {2**63 - 1}, got {2**64}"):
+        rmbp_rs.RMBPConfig(**{field: 2**64})
+
+
+def test_numpy_scalars_are_numbers():
+    config = rmbp_rs.RMBPConfig(k=np.int64(5), l=np.int32(50), belief_threshold=np.float32(0.5))
+    matches = room_matches(0.25)
+    assert rmbp_rs.rmbp(matches.points_source, matches.points_target, config=config).num_inliers > 0
+    assert rmbp_rs.RansacConfig(confidence=np.float32(0.5), max_iterations=np.uint16(100)).confidence == 0.5
+    with pytest.raises(rmbp_rs.InvalidInputError, match="RMBPConfig.k: expected an int, got np.True_"):
+        rmbp_rs.RMBPConfig(k=np.True_)
+    with pytest.raises(rmbp_rs.InvalidInputError, match="RansacConfig.confidence: expected a finite number"):
+        rmbp_rs.RansacConfig(confidence=10**400)

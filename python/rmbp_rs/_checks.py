@@ -7,19 +7,28 @@ in `rmbp_rs.pipeline._checks`."""
 from __future__ import annotations
 
 import math
+import numbers
 
 from rmbp_rs._core import InvalidInputError
 
 __all__ = ["check_bool", "check_float", "check_int"]
 
 
-def check_int(owner: str, name: str, value: object, minimum: int, *, optional: bool = False) -> None:
+# The engine reads counts as 64-bit integers; a larger one failed there with a TypeError or an
+# OverflowError that named no field.
+INT_MAX = 2**63 - 1
+
+
+def check_int(owner: str, name: str, value: object, minimum: int, *, optional: bool = False, maximum: int = INT_MAX) -> None:
     if value is None and optional:
         return
-    if isinstance(value, bool) or not isinstance(value, int):
+    # NumPy's integers are `numbers.Integral` too (np.int64(5) is as good as 5); bools are not ints here.
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or type(value).__name__ == "bool_":
         raise InvalidInputError(f"{owner}.{name}: expected an int, got {value!r}")
-    if value < minimum:
+    if int(value) < minimum:
         raise InvalidInputError(f"{owner}.{name}: expected an int >= {minimum}, got {value!r}")
+    if int(value) > maximum:
+        raise InvalidInputError(f"{owner}.{name}: expected an int <= {maximum}, got {value!r}")
 
 
 def check_float(
@@ -35,13 +44,22 @@ def check_float(
 ) -> None:
     if value is None and optional:
         return
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    # Any real number, NumPy's included (np.float32(0.5)); an int beyond float64's range is not finite.
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or type(value).__name__ == "bool_" or not _finite(value):
         raise InvalidInputError(f"{owner}.{name}: expected a finite number, got {value!r}")
-    too_low = value <= low if low_open else value < low
-    too_high = value >= high if high_open else value > high
+    number = float(value)
+    too_low = number <= low if low_open else number < low
+    too_high = number >= high if high_open else number > high
     if too_low or too_high:
         interval = f"{'(' if low_open else '['}{low}, {high}{')' if high_open or high == math.inf else ']'}"
         raise InvalidInputError(f"{owner}.{name}: expected a number in {interval}, got {value!r}")
+
+
+def _finite(value: numbers.Real) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int too large for a float
+        return False
 
 
 def check_bool(owner: str, name: str, value: object) -> None:

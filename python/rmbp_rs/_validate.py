@@ -22,7 +22,9 @@ def _as_array(name: str, value: Any) -> np.ndarray:
         raise InvalidInputError(f"{name}: cannot be read as an array ({exc})") from exc
     # Integers, booleans and objects are refused rather than cast: an integer array of points is
     # almost always a mix-up (indices passed for coordinates), and casting would hide it.
-    if array.dtype.kind != "f":
+    # float16 and long double are refused too: the engine computes in float64 (and float32 for
+    # descriptors), so either would be converted without a word, one losing digits.
+    if array.dtype.kind != "f" or array.dtype.itemsize not in (4, 8):
         raise InvalidInputError(f"{name}: expected a float32 or float64 array, got dtype {array.dtype}")
     return array
 
@@ -73,7 +75,10 @@ def positive_number(name: str, value: Any) -> float:
     """`value` as a finite float > 0."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise InvalidInputError(f"{name}: expected a positive number, got {value!r}")
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an int beyond float64's range
+        raise InvalidInputError(f"{name}: expected a positive number below 1.8e308, got {value!r}") from None
     if not np.isfinite(number) or number <= 0:
         raise InvalidInputError(f"{name}: expected a positive number, got {value!r}")
     return number

@@ -217,9 +217,7 @@ class RansacConfig:
         owner = "RansacConfig"
         _check_int(owner, "max_iterations", self.max_iterations, 1)
         _check_float(owner, "confidence", self.confidence, low=0.0, high=1.0, low_open=True)
-        _check_int(owner, "seed", self.seed, 0)
-        if self.seed >= 2**64:
-            raise InvalidInputError(f"RansacConfig.seed: expected an int below 2**64, got {self.seed!r}")
+        _check_int(owner, "seed", self.seed, 0, maximum=2**64 - 1)
         _check_bool(owner, "refit", self.refit)
         _check_float(owner, "edge_length_ratio", self.edge_length_ratio, low=0.0, high=1.0, low_open=True, optional=True)
         _check_int(owner, "num_hypotheses", self.num_hypotheses, 1)

@@ -19,6 +19,7 @@ from numpy.typing import NDArray
 from rmbp_rs import _core
 from rmbp_rs._core import InvalidInputError
 from rmbp_rs._files import publish_mode, read_text, write_atomically
+from rmbp_rs._validate import as_float_matrix, as_float_vector
 
 __all__ = ["MatchFile", "format_match_file", "publish_mode", "read_match_file", "read_text", "write_match_file", "write_atomically"]
 
@@ -53,14 +54,17 @@ def read_match_file(path: str | os.PathLike[str]) -> MatchFile:
 
 def format_match_file(points_source: NDArray[np.float64], points_target: NDArray[np.float64], values: NDArray[np.float64]) -> str:
     """The match-file text; every float as Python's `repr` writes it (but for the last digit of an
-    exact tie between two equally short spellings), so a round trip loses nothing."""
-    source = np.ascontiguousarray(points_source, dtype=np.float64).reshape(-1, 3)
-    target = np.ascontiguousarray(points_target, dtype=np.float64).reshape(-1, 3)
-    value = np.ascontiguousarray(values, dtype=np.float64).reshape(-1)
-    if not (len(source) == len(target) == len(value)):
-        raise InvalidInputError(
-            f"values: expected {len(source)} rows like points_source, got points_target {target.shape}, values {value.shape}"
-        )
+    exact tie between two equally short spellings), so a round trip loses nothing. Points (N, 3),
+    values (N,), all finite, else `InvalidInputError`."""
+    # Checked as `rmbp` checks its input: a file the reader would refuse is never written.
+    source = as_float_matrix("points_source", points_source, dtype=np.float64, columns=3, min_rows=0)
+    target = as_float_matrix("points_target", points_target, dtype=np.float64, columns=3, min_rows=0)
+    if target.shape != source.shape:
+        raise InvalidInputError(f"points_target: expected shape {source.shape} like points_source, got {target.shape}")
+    value = np.asarray(values)
+    if value.size == len(source):
+        value = value.reshape(-1)  # a column (N, 1) as well as a vector
+    value = as_float_vector("values", value, length=len(source), low=-np.inf, high=np.inf)
     return _core.format_match_text(source, target, value)
 
 
@@ -72,5 +76,8 @@ def write_match_file(
     *,
     protect: tuple[Path, ...] = (),
 ) -> None:
-    """Writes a match file atomically (never replacing a path in `protect`)."""
-    write_atomically(path, format_match_file(points_source, points_target, values), protect=protect)
+    """Writes a match file atomically (never replacing a path in `protect`). The values are
+    priors or beliefs, so they must lie in [0, 1] (what `rmbp filter` takes as priors)."""
+    text = format_match_file(points_source, points_target, values)
+    as_float_vector("values", np.asarray(values).reshape(-1), length=len(np.asarray(points_source)), low=0.0, high=1.0)
+    write_atomically(path, text, protect=protect)

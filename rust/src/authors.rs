@@ -26,7 +26,7 @@
 //! exactly repeatable.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
-use crate::error::check_coordinates;
+use crate::error::{check_coordinates, check_not_vanishing};
 use crate::graph::MatchGraph;
 use crate::neighbors::{dist2, key, SiteTree};
 use crate::rmbp::RmbpResult;
@@ -191,6 +191,8 @@ pub fn authors_rmbp(
     }
     check_coordinates("points_source", points_source)?;
     check_coordinates("points_target", points_target)?;
+    check_not_vanishing("points_source", points_source)?;
+    check_not_vanishing("points_target", points_target)?;
     if let Some(p) = prior {
         if p.len() != n {
             return Err(EngineError::Shape { name: "prior", expected: format!("({n},)"), actual: format!("({},)", p.len()) });
@@ -224,6 +226,7 @@ pub fn authors_rmbp(
     let t0 = std::time::Instant::now();
     let graph = authors_graph(points_source, points_target, k, l, config.max_compatible, config.max_incompatible);
     let t_graph = t0.elapsed();
+    crate::cancel::check()?; // the graph is most of the time
     let lambda = simon_lambda(graph.max_degree);
     let unary: Vec<f64> = (0..n).map(|i| unary_log_odds(prior.map_or(0.5, |p| p[i]))).collect();
     // tolerance 0: every sweep runs, as in the authors' program.

@@ -36,6 +36,9 @@ pub enum EngineError {
         /// The allowed range, in words (e.g. `a number in [0, 1]`).
         expected: String,
     },
+    /// The call was asked to stop ([`crate::cancel::request_stop`], Ctrl-C in Python).
+    #[error("interrupted")]
+    Interrupted,
 }
 
 impl EngineError {
@@ -45,6 +48,7 @@ impl EngineError {
             EngineError::Shape { name, .. }
             | EngineError::NonFinite { name, .. }
             | EngineError::OutOfRange { name, .. } => name,
+            EngineError::Interrupted => "",
         }
     }
 }
@@ -74,6 +78,26 @@ pub fn check_coordinates(name: &'static str, points: &[Point3]) -> Result<(), En
     Ok(())
 }
 
+/// Smallest largest-coordinate magnitude of a cloud the filter takes (a cloud of zeros aside).
+/// Its ranks and tests compare squared distances: a cloud 1e-155 across has them near 1e-310,
+/// below f64's normal range, where they lose their digits (beliefs moved by up to 0.33, and
+/// scale-free mode kept 3 of the 50 matches it keeps at scale 1). RANSAC rescales itself instead.
+pub const MIN_CLOUD_MAGNITUDE: f64 = 1e-150;
+
+/// Fails with [`EngineError::OutOfRange`] when the largest coordinate magnitude of `points` is
+/// above 0 but below [`MIN_CLOUD_MAGNITUDE`].
+pub fn check_not_vanishing(name: &'static str, points: &[Point3]) -> Result<(), EngineError> {
+    let largest = points.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
+    if largest > 0.0 && largest < MIN_CLOUD_MAGNITUDE {
+        return Err(EngineError::OutOfRange {
+            name,
+            value: format!("{largest:e} (its largest coordinate magnitude)"),
+            expected: format!("a cloud whose largest coordinate magnitude is at least {MIN_CLOUD_MAGNITUDE:e}, where squared distances stay normal doubles; rescale the points"),
+        });
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -86,5 +110,13 @@ mod tests {
         let huge = check_coordinates("points_target", &[[1.0, 2.0, -1e160]]).unwrap_err();
         let text = huge.to_string();
         assert!(text.starts_with("points_target: -1e160 (flat index 2) is out of range"), "{text}");
+    }
+
+    #[test]
+    fn clouds_must_not_vanish() {
+        assert!(check_not_vanishing("p", &[[0.0, 0.0, 0.0]]).is_ok());
+        assert!(check_not_vanishing("p", &[[0.0, 1e-150, 1e-300]]).is_ok());
+        let tiny = check_not_vanishing("points_source", &[[1e-160, 0.0, -3e-155]]).unwrap_err();
+        assert!(tiny.to_string().starts_with("points_source: 3e-155 (its largest coordinate magnitude) is out of range"), "{tiny}");
     }
 }

@@ -384,6 +384,10 @@ pub fn build_graph(points_source: &[Point3], points_target: &[Point3], params: &
     let t_sites = t0.elapsed();
     let make = |sites: &Sites| -> (KnnLists, FarThresholds) { neighborhoods(&sites.positions, params.k, params.l, params.far) };
     let ((knn_s, far_s), (knn_t, far_t)) = rayon::join(|| make(&ss), || make(&st));
+    if crate::cancel::stop_requested() {
+        // Ctrl-C: an edgeless graph of the right size, which the caller discards at its next check.
+        return MatchGraph::from_edges(n, &[]);
+    }
     let t_nb = t0.elapsed();
     let far_exact = far_s.exact && far_t.exact;
     let (unit_s, unit_t) = (unit_of(&far_s), unit_of(&far_t));

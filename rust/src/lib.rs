@@ -19,6 +19,7 @@
 
 pub mod authors;
 pub mod bp;
+pub mod cancel;
 pub mod error;
 pub mod graph;
 pub mod match_file;

@@ -116,6 +116,8 @@ pub fn putative_matches(
         }
     }
     let nn = nearest_neighbors(source, target, dim, options.mutual, options.ratio.is_some(), Isa::detect());
+    // A stop cuts the product short and leaves placeholder neighbours (see `nearest_distinct`).
+    crate::cancel::check()?;
     let mut out = Matches::default();
     for (i, row) in nn.rows.iter().enumerate() {
         if options.mutual && nn.cols[row.j1 as usize] != i as u32 {
@@ -587,6 +589,12 @@ fn nearest_distinct(
     // cost ~15% of the product at dim 128).
     let target_t = transpose(target, dim);
     let (row_cand, col_cand) = candidates(source, &target_t, dim, &ns, &nt, want_cols, isa);
+    if crate::cancel::stop_requested() {
+        // The product was cut short (Ctrl-C): placeholders of the right shape, which the caller
+        // discards, instead of re-ranking (and scanning for) candidates that were never found.
+        let rows = vec![RowNn { j1: 0, d1: 0.0, d2: 0.0 }; n_s];
+        return NearestNeighbors { rows, cols: vec![0; if want_cols { n_t } else { 0 }], fallbacks: 0 };
+    }
 
     // Exact re-ranking of the candidates; exact scan where the bound cannot vouch for them.
     let need_row = if want_second { 2 } else { 1 };
@@ -698,6 +706,9 @@ fn candidates(
     let n_threads = rayon::current_num_threads();
     let slots: Vec<std::sync::Mutex<Option<Worker>>> = (0..=n_threads).map(|_| Default::default()).collect();
     row_part.par_chunks_mut(TILE_ROWS).enumerate().for_each(|(task, rows_top)| {
+        if crate::cancel::stop_requested() {
+            return; // Ctrl-C: the caller discards the candidates
+        }
         let slot = rayon::current_thread_index().filter(|&t| t < n_threads).unwrap_or(n_threads);
         let mut guard = slots[slot].lock().unwrap_or_else(|e| e.into_inner());
         let w = guard.get_or_insert_with(|| Worker::new(n_t, want_cols));

@@ -7,14 +7,17 @@
 
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError};
+use std::time::Duration;
 
 use numpy::ndarray::{Array2, Array3, ArrayView2};
 use numpy::{IntoPyArray, PyArray1, PyArray2, PyArray3, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::create_exception;
-use pyo3::exceptions::{PyRuntimeError, PyValueError};
+use pyo3::exceptions::{PyKeyboardInterrupt, PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
 
 use crate::authors::{self, AuthorsConfig};
+use crate::cancel;
 use crate::match_file;
 use crate::matching::{self, MatchOptions};
 use crate::ransac::{self, RansacConfig};
@@ -62,27 +65,103 @@ fn to_py_err(py: Python<'_>, error: EngineError) -> PyErr {
     err
 }
 
+/// How often a call waiting for the engine looks for a pending signal: a short call returns
+/// before the first look; an interrupted one stops within this plus the engine's next check.
+const SIGNAL_POLL: Duration = Duration::from_millis(50);
+
+/// Stack of the engine's thread: the 8 MiB a Python thread has by default, doubled (the engine
+/// ran on the caller's thread before, and nothing in it recurses deeply; room to spare).
+const ENGINE_STACK: usize = 16 << 20;
+
 /// Releases the GIL, runs `work` (catching any panic so that it never reaches Python), and maps
 /// engine errors to `InvalidInputError`.
+///
+/// With `interruptible`, `work` runs on a thread of its own while this thread waits and, every
+/// [`SIGNAL_POLL`], lets Python run its signal handlers: on Ctrl-C (`KeyboardInterrupt`, main
+/// thread only) it asks the engine to stop ([`cancel::request_stop`]), waits for it, and raises
+/// the interrupt. Before, the GIL-free call ran to its end first (a minute for a 10M-hypothesis
+/// RANSAC on noise). The thread costs about 65 us a call here (a 50-match RANSAC took 33 us, then
+/// 100), so calls whose size bounds their time to a few tens of milliseconds
+/// ([`interruptible`] says no) run on this thread as before.
 fn call_engine<T: Send>(
     py: Python<'_>,
+    interruptible: bool,
     work: impl FnOnce() -> Result<T, EngineError> + Send,
 ) -> PyResult<T> {
-    let outcome = py.detach(|| run_parallel(|| catch_unwind(AssertUnwindSafe(work))));
-    match outcome {
-        Ok(Ok(value)) => Ok(value),
-        Ok(Err(error)) => Err(to_py_err(py, error)),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<&str>()
-                .map(|s| s.to_string())
-                .or_else(|| panic.downcast_ref::<String>().cloned())
-                .unwrap_or_else(|| "unknown panic".to_string());
-            Err(EngineFailure::new_err(format!(
-                "internal error in the rmbp_rs engine: {what} (please report this with the input)"
-            )))
-        }
+    if !interruptible {
+        let outcome = py.detach(|| run_parallel(|| catch_unwind(AssertUnwindSafe(work))));
+        return match outcome {
+            Ok(Ok(value)) => Ok(value),
+            Ok(Err(error)) => Err(to_py_err(py, error)),
+            Err(panic) => Err(internal_error(&panic_text(&*panic))),
+        };
     }
+    let mut interrupt: Option<PyErr> = None;
+    let outcome = py.detach(|| {
+        std::thread::scope(|scope| {
+            let (done, finished) = mpsc::channel::<()>();
+            let worker = std::thread::Builder::new().name("rmbp_rs engine".into()).stack_size(ENGINE_STACK).spawn_scoped(
+                scope,
+                move || {
+                    let outcome = run_parallel(|| catch_unwind(AssertUnwindSafe(work)));
+                    let _ = done.send(());
+                    outcome
+                },
+            );
+            let worker = match worker {
+                Ok(worker) => worker,
+                Err(error) => return Err(format!("could not start the engine's thread: {error}")),
+            };
+            loop {
+                match finished.recv_timeout(SIGNAL_POLL) {
+                    Ok(()) | Err(RecvTimeoutError::Disconnected) => break,
+                    Err(RecvTimeoutError::Timeout) if interrupt.is_none() => {
+                        if let Err(error) = Python::attach(|py| py.check_signals()) {
+                            interrupt = Some(error);
+                            cancel::request_stop();
+                        }
+                    }
+                    Err(RecvTimeoutError::Timeout) => {}
+                }
+            }
+            let joined = worker.join();
+            if interrupt.is_some() {
+                cancel::clear_stop();
+            }
+            joined.map_err(|panic| panic_text(&*panic))
+        })
+    });
+    // The signal was taken from Python's queue: it must be raised, whatever the engine returned.
+    if let Some(error) = interrupt {
+        return Err(error);
+    }
+    match outcome {
+        Ok(Ok(Ok(value))) => Ok(value),
+        Ok(Ok(Err(EngineError::Interrupted))) => {
+            Err(PyKeyboardInterrupt::new_err("an engine call in another thread was interrupted (Ctrl-C stops every call in flight)"))
+        }
+        Ok(Ok(Err(error))) => Err(to_py_err(py, error)),
+        Ok(Err(panic)) => Err(internal_error(&panic_text(&*panic))),
+        Err(what) => Err(internal_error(&what)),
+    }
+}
+
+/// Whether a call is worth an interruptible run: `work` counts its elementary steps (point
+/// evaluations, descriptor pairs, matches in a graph); below a million they take milliseconds.
+fn interruptible(work: f64) -> bool {
+    work >= 1e6
+}
+
+fn panic_text(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "unknown panic".to_string())
+}
+
+fn internal_error(what: &str) -> PyErr {
+    EngineFailure::new_err(format!("internal error in the rmbp_rs engine: {what} (please report this with the input)"))
 }
 
 fn shape_err(py: Python<'_>, name: &'static str, expected: &str, actual: &[usize]) -> PyErr {
@@ -138,7 +217,9 @@ fn py_putative_matches<'py>(
     let dim = shape_source[1];
     let (source, target) = (rows_from(&desc_source), rows_from(&desc_target));
     let options = MatchOptions { mutual, ratio };
-    let matches = call_engine(py, move || matching::putative_matches(&source, &target, dim, &options))?;
+    // Descriptor pairs: 1e6 of them at dimension 32 take a few milliseconds.
+    let pairs = (source.len() / dim.max(1)) as f64 * (target.len() / dim.max(1)) as f64;
+    let matches = call_engine(py, interruptible(pairs), move || matching::putative_matches(&source, &target, dim, &options))?;
     let count = matches.pairs.len();
     let flat: Vec<i64> = matches.pairs.iter().flat_map(|p| [p[0] as i64, p[1] as i64]).collect();
     let pairs = Array2::from_shape_vec((count, 2), flat)
@@ -245,7 +326,8 @@ fn py_rmbp<'py>(
     let source = points_from(py, "points_source", &points_source)?;
     let target = points_from(py, "points_target", &points_target)?;
     let prior: Option<Vec<f64>> = prior.map(|p| p.as_array().iter().copied().collect());
-    let result = call_engine(py, move || filter.run(&source, &target, prior.as_deref()))?;
+    // About 5 us a match (the 5k speed case): a 2,000-match call is 10 ms.
+    let result = call_engine(py, interruptible(500.0 * source.len() as f64), move || filter.run(&source, &target, prior.as_deref()))?;
     Ok((
         result.belief.into_pyarray(py),
         result.inliers.into_pyarray(py),
@@ -329,7 +411,7 @@ fn py_filter_match_file(
         true => InvalidInputError::new_err(format!("match_file: {label}: {}", error.value(py))),
         false => error,
     };
-    let (result, kept_text) = call_engine(py, move || {
+    let (result, kept_text) = call_engine(py, interruptible(500.0 * rows.values.len() as f64), move || {
         let result = filter.run(&rows.points_source, &rows.points_target, Some(&rows.values))?;
         let kept: Vec<usize> = (0..rows.values.len()).filter(|&i| result.inliers[i]).collect();
         let pick = |points: &[Point3]| kept.iter().map(|&i| points[i]).collect::<Vec<_>>();
@@ -424,7 +506,9 @@ fn py_ransac<'py>(
     let target = points_from(py, "points_target", &points_target)?;
     let weights: Option<Vec<f64>> = sampling_weights.map(|w| w.as_array().iter().copied().collect());
     let config = RansacConfig { max_iterations, confidence, seed, refit, edge_length_ratio, num_hypotheses };
-    let result = call_engine(py, move || {
+    // Point evaluations at most: hypotheses times matches.
+    let steps = max_iterations as f64 * source.len() as f64;
+    let result = call_engine(py, interruptible(steps), move || {
         ransac::ransac(&source, &target, max_correspondence_distance, weights.as_deref(), &config)
     })?;
     let flat: Vec<f64> = result.t_target_source.iter().flatten().copied().collect();

@@ -116,12 +116,18 @@ pub fn ransac(
 
     // Step 1: centre both clouds (precision far from the origin) and measure them in units of the
     // power of two nearest `max_correspondence_distance` (f32 scoring at any scale: squared
-    // residuals of clouds at 1e40, or at 1e-40, would overflow or vanish in f32). A power of two
-    // scales every f64 and f32 operation exactly, so the result at ordinary scales is unchanged
-    // bit for bit.
-    let unit = power_of_two_near(max_correspondence_distance);
+    // residuals of clouds at 1e40, or at 1e-40, would overflow or vanish in f32), or nearest the
+    // clouds' reach from their centroids where that is smaller: a distance of 1e100 on clouds a
+    // metre across would otherwise leave coordinates of 1e-100, zero in f32 (and no inlier). A
+    // power of two scales every f64 and f32 operation exactly, so the result at ordinary scales
+    // is unchanged bit for bit, whichever of the two is chosen.
     let centroid_source = centroid(points_source);
     let centroid_target = centroid(points_target);
+    let reach = |points: &[Point3], c: &Point3| {
+        points.iter().flat_map(|p| (0..3).map(move |k| (p[k] - c[k]).abs())).fold(0.0f64, f64::max)
+    };
+    let extent = reach(points_source, &centroid_source).max(reach(points_target, &centroid_target));
+    let unit = power_of_two_near(if extent > 0.0 { max_correspondence_distance.min(extent) } else { max_correspondence_distance });
     let source = centred_in_units(points_source, &centroid_source, unit);
     let target = centred_in_units(points_target, &centroid_target, unit);
     let soa = Soa::new(&source, &target);
@@ -139,6 +145,7 @@ pub fn ransac(
     let mut top: Vec<Candidate> = Vec::new();
     let mut drawn = 0usize;
     while drawn < config.max_iterations {
+        crate::cancel::check()?; // between batches of BATCH hypotheses (Ctrl-C)
         let end = (drawn + BATCH).min(config.max_iterations);
         // A hypothesis of this batch must beat `bound` strictly to enter (earlier indices win ties).
         let bound = if top.len() < wanted { 2 } else { top[wanted - 1].count.max(2) };
@@ -604,11 +611,15 @@ impl Sampler {
             };
             return Err(out_of_range("sampling_weights", value, "at least 3 positive weights"));
         }
+        // Summed in units of a power of two near the largest weight: exact (ordinary weights
+        // sample as before, bit for bit), and weights near 1e305 no longer sum to infinity.
+        let largest = weights.iter().copied().fold(0.0f64, f64::max);
+        let unit = power_of_two_near(largest);
         let mut sum = 0.0;
         let cumulative = weights
             .iter()
             .map(|w| {
-                sum += w;
+                sum += w / unit;
                 sum
             })
             .collect();
@@ -959,6 +970,39 @@ mod tests {
             in_units.t_target_source = unscaled(&r.t_target_source, s);
             check(&in_units, &p.truth, &p.is_inlier, 0.5, 0.02, &format!("scale {s:e}"));
         }
+    }
+
+    #[test]
+    fn a_distance_far_beyond_the_clouds_counts_every_match() {
+        // Clouds a few units across, distances up to 1e300: every match is an inlier. Measured in
+        // units of the distance, the coordinates were zero in f32 (no inlier above about 6.7e80).
+        let truth = transform(&rotation([0.2, 0.9, -0.3], 30.0), &Vector3::new(0.1, 0.2, -0.4));
+        let p = problem(40, 0, 0.0, truth, 8);
+        for distance in [1e3, 1e30, 1e81, 1e100, 1e300] {
+            let r = ransac(&p.source, &p.target, distance, None, &config(200)).unwrap();
+            assert_eq!(r.inliers.iter().filter(|&&b| b).count(), 40, "distance {distance:e}");
+        }
+    }
+
+    #[test]
+    fn weights_sample_alike_at_any_scale() {
+        // Weights are summed in units of a power of two near the largest: 1e305 each no longer
+        // sums to infinity (where every sample fell on the first rows), and any power of two
+        // draws exactly the samples that weights of 1 draw.
+        let truth = transform(&rotation([0.4, 0.1, 0.7], 50.0), &Vector3::new(0.5, 0.0, 0.3));
+        let p = problem(100, 900, 0.002, truth, 4);
+        let ones = vec![1.0; 1000];
+        let reference = ransac(&p.source, &p.target, 0.02, Some(&ones), &config(2_000)).unwrap();
+        check(&reference, &p.truth, &p.is_inlier, 0.5, 0.02, "weights 1");
+        for scale in [2f64.powi(-1000), 2f64.powi(1000)] {
+            let weights = vec![scale; 1000];
+            let r = ransac(&p.source, &p.target, 0.02, Some(&weights), &config(2_000)).unwrap();
+            assert_eq!(r.t_target_source, reference.t_target_source, "weights {scale:e}");
+            assert_eq!(r.iterations, reference.iterations);
+        }
+        let huge = vec![1e305; 1000];
+        let r = ransac(&p.source, &p.target, 0.02, Some(&huge), &config(2_000)).unwrap();
+        check(&r, &p.truth, &p.is_inlier, 0.5, 0.02, "weights 1e305");
     }
 
     #[test]

@@ -8,7 +8,7 @@
 //! the first round.
 
 use crate::bp::{belief_propagation, simon_lambda, unary_log_odds, BpOptions};
-use crate::error::check_coordinates;
+use crate::error::{check_coordinates, check_not_vanishing};
 use crate::graph::{build_graph, GraphParams};
 use crate::neighbors::FarMethod;
 use crate::profile::profiling;
@@ -203,6 +203,8 @@ pub fn rmbp(
     // Set when a halving round would drop matches above the threshold: the cascade stops there.
     let mut deciding = false;
     loop {
+        // Between rounds (each well under a second at 500k matches): Ctrl-C stops the call here.
+        crate::cancel::check()?;
         let m = active.len();
         let ps: Vec<Point3> = active.iter().map(|&i| points_source[i as usize]).collect();
         let pt: Vec<Point3> = active.iter().map(|&i| points_target[i as usize]).collect();
@@ -220,6 +222,7 @@ pub fn rmbp(
         }
         let t_round = std::time::Instant::now();
         let graph = build_graph(&ps, &pt, &gp);
+        crate::cancel::check()?; // a stopped build returns an edgeless graph
         let t_graph = t_round.elapsed();
         first.get_or_insert((graph.num_compatible, graph.num_incompatible));
         let lambda = config.lambda.unwrap_or_else(|| simon_lambda(graph.max_degree));
@@ -440,6 +443,8 @@ fn validate(
     }
     check_coordinates("points_source", points_source)?;
     check_coordinates("points_target", points_target)?;
+    check_not_vanishing("points_source", points_source)?;
+    check_not_vanishing("points_target", points_target)?;
     if let Some(p) = prior {
         if p.len() != n {
             return Err(EngineError::Shape { name: "prior", expected: format!("({n},)"), actual: format!("({},)", p.len()) });
