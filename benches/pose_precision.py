@@ -54,7 +54,7 @@ def main() -> int:
     from rmbp_rs.pipeline import RefineConfig, RegistrationConfig, register
     from rmbp_rs.stress import transform_points
 
-    files = sorted(p for p in (args.harness_out / "cache" / "pairs").glob("7scenes*.npz") if any(t in p.name for t in TUNING_PAIRS))
+    files = sorted(p for p in (args.harness_out / "cache" / "pairs").glob("7scenes*.npz") if any(t in p.name for t in TUNING_PAIRS) and "apart" not in p.name)
     if len(files) != len(TUNING_PAIRS):
         print(
             f"error: harness_out: expected one file for each of the {len(TUNING_PAIRS)} tuning pairs in {args.harness_out}/cache/pairs "

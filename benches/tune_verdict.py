@@ -6,7 +6,8 @@ rooms (`rmbp_rs.synthetic`, seeds 1-3 unless `--seeds` says otherwise, orbit and
 
 Renders the sequences into DIR (default /tmp/rmbp-tune; about 2.5 min once), runs
 `rmbp bench registration` on them with the given methods into DIR/results and prints, per method,
-registration recall and verdict precision (right / converged), then each pair's margin and rival
+registration recall and verdict precision (right / converged; the pairs cut apart, which share no
+surface, count every converged result as wrong), then each pair's margin and rival
 support for `ours` (the figures `SolveConfig.min_margin` and `rival_support_ratio` were chosen
 from), the support thickness of every converged pose of `ours-no-verdict` (the figure
 `SolveConfig.min_thickness_factor` is checked against) and the free-space violation of every pose
@@ -46,11 +47,16 @@ def main() -> None:
     out = work / "results"
     subprocess.run([sys.executable, "-m", "rmbp_rs", "bench", "registration", *data, "--methods", args.methods, "--out", str(out), "--quiet"], check=True)
     rows = [json.loads(line) for line in (out / "results.jsonl").read_text().splitlines()]
-    print(f"inputs: {2 * len(seeds)} generated rooms (seeds {args.seeds}) x their fragment pairs with overlap above 10%")
+    print(f"inputs: {2 * len(seeds)} generated rooms (seeds {args.seeds}) x their fragment pairs with overlap above 10%, and the pairs cut apart (no shared surface)")
     for method in args.methods.split(","):
         mine = [r for r in rows if r["method"] == method and not r["error"]]
+        overlapping = [r for r in mine if r["split"] != "NoOverlap"]
+        apart = [r for r in mine if r["split"] == "NoOverlap"]
         converged = [r for r in mine if r["converged"]]
-        print(f"{method:22s} recall {sum(r['success'] for r in mine)}/{len(mine)}  right/converged {sum(r['success'] for r in converged)}/{len(converged)}")
+        print(
+            f"{method:22s} recall {sum(r['success'] for r in overlapping)}/{len(overlapping)}  right/converged {sum(r['success'] for r in converged)}/{len(converged)}"
+            f"  (converged on pairs cut apart: {sum(r['converged'] for r in apart)}/{len(apart)})"
+        )
     print("ours, pairs with a rival of another basin (margin < 1): success, margin, support, rival support")
     for r in sorted((r for r in rows if r["method"] == "ours" and r.get("margin") is not None and r["margin"] < 1), key=lambda r: r["margin"]):
         print(f"  {int(r['success'])} {r['margin']:.3f} {r['num_inliers']} {r['runner_up_support']}")

@@ -251,17 +251,47 @@ def quick_run(tmp_path_factory):
     return out
 
 
+def test_pairs_cut_apart_share_no_surface(quick_run):
+    """The prepared keypoints of a pair cut apart lie farther from the target's points under the
+    truth than the cut (less a voxel's reach: a voxel's centroid may sit nearer than its points)."""
+    from rmbp_rs.bench.cases import APART_DISTANCE, NO_OVERLAP_SPLIT, fragment_points, load_prepared, source_rows
+    from rmbp_rs.stress import transform_points
+
+    paths = [p for p in (quick_run / "cache" / "pairs").glob("*.npz") if "_apart-" in p.name]
+    assert len(paths) == 1, paths
+    pair = load_prepared(paths[0])
+    assert pair.spec.split == NO_OVERLAP_SPLIT and pair.spec.apart == APART_DISTANCE and len(pair.gt_source) == 0
+    target = fragment_points(pair.spec.kind, pair.spec.folder, pair.spec.target)
+    moved = transform_points(pair.T_truth, pair.keypoints_source)
+    from rmbp_rs import putative_matches
+
+    nearest = np.sqrt(putative_matches(moved, target, mutual=False).distances)
+    assert len(moved) > 500 and nearest.min() > APART_DISTANCE - np.sqrt(3) * pair.voxel_size
+    rows = source_rows(pair.spec)
+    whole = fragment_points(pair.spec.kind, pair.spec.folder, pair.spec.source)
+    assert rows is not None and 3000 <= rows.sum() < len(whole)
+
+
 def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
     rows = read_rows(quick_run / "results.jsonl")
     assert {r["suite"] for r in rows} == set(SUITES)
     for row in rows:
         assert set(ROW_FIELDS) <= set(row), row
-    registration = {r["method"]: r for r in rows if r["suite"] == "registration"}
+    registration = {r["method"]: r for r in rows if r["suite"] == "registration" and not r["case"].endswith(" apart")}
     assert registration["ours"]["error"] is None and registration["ours"]["success"] is True
     assert registration["ours"]["split"] == "3DMatch" and 0.3 < registration["ours"]["overlap"] < 1
     assert registration["open3d-ransac-100k"]["error"] is None
     assert registration["kiss-matcher"]["error"] is None
     assert registration["teaser"]["error"].startswith("cannot run:")
+    # The same pair cut apart (the source's points farther than 0.3 m from the target under the
+    # truth): no pose is right, so converged is wrong and success impossible.
+    apart = {r["method"]: r for r in rows if r["suite"] == "registration" and r["case"].endswith(" apart")}
+    assert set(apart) == set(registration)
+    assert apart["ours"]["error"] is None and apart["ours"]["split"] == "NoOverlap" and apart["ours"]["overlap"] == 0
+    assert apart["ours"]["converged"] is False and apart["ours"]["reason"]
+    assert not any(r.get("success") or r.get("success_re_te") for r in apart.values())
+    # Only the registration suite uses it: the others have no true match to work on there.
+    assert not any(r["case"].endswith(" apart") for r in rows if r["suite"] != "registration")
     outliers = [r for r in rows if r["suite"] == "outliers" and r["error"] is None]
     assert {(r["truth"], r["kind"]) for r in outliers} == {(t, k) for t in ("fpfh", "nearest") for k in ("uniform", "structured", "cloud")}
     # The "nearest" true matches lie within 1 cm of their partner and get the 2 cm inlier distance.
@@ -282,7 +312,7 @@ def test_quick_run_writes_every_suite_rows_report_and_plots(quick_run):
     speed = [r for r in rows if r["suite"] == "speed"]
     assert all(r["error"] is None and r["reference_seconds"] > 0 for r in speed), speed
     report = (quick_run / "report.md").read_text()
-    for heading in ("## Registration", "## Correspondences", "## Outliers", "## Speed", "## Descriptors", "## HPatches", "Machine:", "Versions:", "rmbp bench all"):
+    for heading in ("## Registration", "### Pairs that share no surface, 1 pairs", "## Correspondences", "## Outliers", "## Speed", "## Descriptors", "## HPatches", "Machine:", "Versions:", "rmbp bench all"):
         assert heading in report
     # Descriptors: FPFH runs on the 3DMatch clouds, MVDesc says why it cannot (no RGB-D frames).
     descriptors = {r["method"]: r for r in rows if r["suite"] == "descriptors"}

@@ -10,6 +10,7 @@ descriptors, putative matches and their ground-truth labels) are written to
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import hashlib
 import itertools
@@ -29,11 +30,13 @@ from rmbp_rs.stress import transform_points
 __all__ = [
     "DEFAULT_DATA",
     "LABEL_DISTANCE",
+    "NO_OVERLAP_SPLIT",
     "PairSpec",
     "PreparedPair",
     "discover_pairs",
     "load_prepared",
     "prepare_pair",
+    "source_rows",
     "training_frames_used",
 ]
 
@@ -50,6 +53,14 @@ GT_CORRESPONDENCE_MAX = 20_000
 FRAMES_PER_FRAGMENT = 50
 MIN_OVERLAP = 0.1
 HIGH_OVERLAP = 0.3
+# Pairs that share no surface, for the verdict (registration suite only): the source cut to its
+# points farther than APART_DISTANCE from the target under the truth, where at least
+# APART_MIN_POINTS remain. No pose is right then, so every `converged=True` is a wrong pose
+# reported as converged. 0.3 m lies beyond both success tests' bounds (RMSE 0.2 m, TE 0.3 m);
+# 3,000 points are about 1,000 keypoints at the 5 cm voxel, a cloud a user would try to register.
+NO_OVERLAP_SPLIT = "NoOverlap"
+APART_DISTANCE = 0.3
+APART_MIN_POINTS = 3000
 # 7-Scenes redkitchen frames reserved for MVDesc training.
 TRAINING_SEQUENCE, TRAINING_FRAMES = "7scenes-redkitchen", range(0, 600)
 
@@ -59,7 +70,9 @@ class PairSpec:
     """One registration pair: `source` is registered into `target`'s frame.
 
     `kind` is `"sequence"` (ids are first frames of 50-frame fragments) or `"3dmatch"` (ids are
-    `cloud_bin_ID.ply` numbers); `split` is `"3DMatch"` (overlap > 30%) or `"3DLoMatch"` (10-30%).
+    `cloud_bin_ID.ply` numbers); `split` is `"3DMatch"` (overlap > 30%), `"3DLoMatch"` (10-30%) or
+    `"NoOverlap"`; `apart`, when above 0, cuts the source to its points farther than that from the
+    target under the truth (the `"NoOverlap"` pairs, named `... apart`, overlap 0).
     """
 
     name: str
@@ -71,6 +84,7 @@ class PairSpec:
     overlap: float
     split: str
     T_target_source: tuple[tuple[float, ...], ...]
+    apart: float = 0.0
 
     def truth(self) -> NDArray[np.float64]:
         return np.asarray(self.T_target_source, dtype=np.float64)
@@ -84,7 +98,7 @@ def _parse_spec(spec: str, data_root: Path) -> tuple[Path, tuple[int, int] | Non
     if not folder.exists() and not folder.is_absolute() and (data_root / folder).exists():
         folder = data_root / folder
     if not folder.is_dir():
-        raise InvalidInputError(f"--data: {spec!r} is not a folder (looked in . and {str(data_root)!r})")
+        raise InvalidInputError(f"--data: {spec!r} is not a folder (looked in . and {str(data_root)!r}; --data-root DIR or RMBP_DATA sets where names are looked up)")
     frames = (int(match.group(2)), int(match.group(3))) if match.group(2) is not None else None
     if frames is not None and frames[1] <= frames[0]:
         raise InvalidInputError(f"--data: frames A:B need A < B, got {spec!r}")
@@ -112,6 +126,34 @@ def _overlap(points_source: NDArray[np.float64], points_target: NDArray[np.float
     return min(_fraction_within(moved, points_target, 0.05), _fraction_within(points_target, moved, 0.05))
 
 
+def _apart_rows(points_source: NDArray[np.float64], points_target: NDArray[np.float64], T: NDArray[np.float64], distance: float) -> NDArray[np.bool_]:
+    """Which source points lie farther than `distance` from every target point under `T`."""
+    import open3d.core as o3c
+
+    search = o3c.nns.NearestNeighborSearch(o3c.Tensor(np.ascontiguousarray(points_target, dtype=np.float64)))
+    search.knn_index()
+    _, squared = search.knn_search(o3c.Tensor(np.ascontiguousarray(transform_points(T, points_source))), 1)
+    return np.asarray(squared.numpy().reshape(-1) > distance**2)
+
+
+def _apart_pair(spec: PairSpec, points_source: NDArray[np.float64], points_target: NDArray[np.float64]) -> PairSpec | None:
+    """The `NoOverlap` pair cut from `spec` (any overlap), or `None` when too few points stay."""
+    kept = int(_apart_rows(points_source, points_target, spec.truth(), APART_DISTANCE).sum())
+    if kept < APART_MIN_POINTS:
+        return None
+    return dataclasses.replace(spec, name=f"{spec.name} apart", overlap=0.0, split=NO_OVERLAP_SPLIT, apart=APART_DISTANCE)
+
+
+@functools.lru_cache(maxsize=16)
+def source_rows(spec: PairSpec, cache_dir: Path | None = None) -> NDArray[np.bool_] | None:
+    """Which of the source fragment's full-resolution points the pair keeps (`None`: all)."""
+    if spec.apart <= 0:
+        return None
+    points_source = fragment_points(spec.kind, spec.folder, spec.source, cache_dir)
+    points_target = fragment_points(spec.kind, spec.folder, spec.target, cache_dir)
+    return _apart_rows(points_source, points_target, spec.truth(), spec.apart)
+
+
 def _fragment(folder: Path, first: int, cache_dir: Path | None) -> Any:
     from rmbp_rs.fragments import build_fragment
 
@@ -131,7 +173,8 @@ def _read_cloud(path: Path) -> NDArray[np.float64]:
 
 
 def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path | None = None) -> list[PairSpec]:
-    """Every pair with ground-truth overlap above 10% in the given data, with its split."""
+    """Every pair with ground-truth overlap above 10% in the given data, with its split, then the
+    `NoOverlap` pairs cut from every pair of fragments (any overlap) of each dataset."""
     from rmbp_rs.fragments import fragment_ground_truth
     from rmbp_rs.pipeline import read_3dmatch_log
 
@@ -144,6 +187,7 @@ def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path |
             dataset = folder.name
             log = read_3dmatch_log(folder / "gt.log")
             clouds: dict[int, NDArray[np.float64]] = {}
+            apart: list[PairSpec] = []
             for (i, j), T_i_j in sorted(log.items()):
                 if not ((folder / f"cloud_bin_{i}.ply").is_file() and (folder / f"cloud_bin_{j}.ply").is_file()):
                     continue  # the log covers the whole scene; only the fragments present are pairs
@@ -152,8 +196,11 @@ def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path |
                         clouds[k] = _read_cloud(folder / f"cloud_bin_{k}.ply")
                 overlap = _overlap(clouds[j], clouds[i], T_i_j)
                 split = _split(overlap)
+                pair = PairSpec(f"{dataset}/{j}->{i}", dataset, "3dmatch", str(folder), j, i, overlap, split or "", _tuple(T_i_j))
                 if split is not None:
-                    pairs.append(PairSpec(f"{dataset}/{j}->{i}", dataset, "3dmatch", str(folder), j, i, overlap, split, _tuple(T_i_j)))
+                    pairs.append(pair)
+                apart.append(pair)
+            pairs += [p for p in (_apart_pair(s, clouds[s.source], clouds[s.target]) for s in apart) if p is not None]
             continue
         from rmbp_rs.sequence import RGBDSequence
 
@@ -165,12 +212,17 @@ def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path |
         if len(firsts) < 2:
             raise InvalidInputError(f"--data: {spec!r} gives fewer than two {FRAMES_PER_FRAGMENT}-frame fragments")
         fragments = {first: _fragment(folder, first, cache_dir) for first in firsts}
+        apart = []  # every pair of fragments, cut apart below
         for a, b in itertools.combinations(firsts, 2):
             T_a_b = fragment_ground_truth(fragments[a], fragments[b])
             overlap = _overlap(np.asarray(fragments[b].points), np.asarray(fragments[a].points), T_a_b)
             split = _split(overlap)
+            pair = PairSpec(f"{dataset}/{b}->{a}", dataset, "sequence", str(folder), b, a, overlap, split or "", _tuple(T_a_b))
             if split is not None:
-                pairs.append(PairSpec(f"{dataset}/{b}->{a}", dataset, "sequence", str(folder), b, a, overlap, split, _tuple(T_a_b)))
+                pairs.append(pair)
+            apart.append(pair)
+        points = {first: np.asarray(fragment.points, dtype=np.float64) for first, fragment in fragments.items()}
+        pairs += [p for p in (_apart_pair(s, points[s.source], points[s.target]) for s in apart) if p is not None]
     return pairs
 
 
@@ -301,6 +353,10 @@ def prepare_pair(pair: PairSpec, out_dir: Path, *, voxel_size: float, cache_dir:
     if path.is_file():
         return path
     points_source, down_s, kp_s, desc_s, sec_s = _side(pair.kind, pair.folder, pair.source, voxel_size, cache_dir)
+    rows_kept = source_rows(pair, cache_dir)
+    if rows_kept is not None:
+        points_source = points_source[rows_kept]
+        down_s, kp_s, desc_s, sec_s = _features(points_source, voxel_size)
     points_target, down_t, kp_t, desc_t, sec_t = _side(pair.kind, pair.folder, pair.target, voxel_size, cache_dir)
     mutual = putative_matches(desc_s, desc_t, mutual=True)
     nearest = putative_matches(desc_s, desc_t, mutual=False)

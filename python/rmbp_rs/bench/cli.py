@@ -129,7 +129,7 @@ def _task_settings(task: dict[str, Any], args: argparse.Namespace) -> dict[str, 
 
 
 def run_bench(args: argparse.Namespace) -> int:
-    from rmbp_rs.bench.cases import DEFAULT_DATA, discover_pairs, load_prepared, prepare_pair, training_frames_used
+    from rmbp_rs.bench.cases import DEFAULT_DATA, NO_OVERLAP_SPLIT, discover_pairs, load_prepared, prepare_pair, training_frames_used
     from rmbp_rs.bench.report import build_report
     from rmbp_rs.bench.runner import execute, machine, plan
     from rmbp_rs.bench.suites import SUITES
@@ -177,6 +177,8 @@ def run_bench(args: argparse.Namespace) -> int:
                 "evaluate on frames 600-999 (or pass --allow-training-frames for a figure that is not a result)"
             )
         pairs = discover_pairs(specs, data_root=root)
+        if "registration" not in suites:
+            pairs = [pair for pair in pairs if pair.split != NO_OVERLAP_SPLIT]  # only the verdict's test uses them
         if not pairs:
             raise InvalidInputError(f"--data: {list(specs)} hold no pair with ground-truth overlap above 10%")
         if args.quick:

@@ -159,9 +159,16 @@ def _ours(
         clouds: tuple[Any, Any] = kp
         start = time.perf_counter()
         if pair.spec.kind == "sequence":
-            from rmbp_rs.bench.cases import _fragment
+            from rmbp_rs.bench.cases import _fragment, source_rows
 
-            clouds = (_fragment(Path(pair.spec.folder), pair.spec.source, None), _fragment(Path(pair.spec.folder), pair.spec.target, None))
+            source = _fragment(Path(pair.spec.folder), pair.spec.source, None)
+            rows = source_rows(pair.spec)
+            if rows is not None:
+                # A pair cut apart: the source fragment keeps the same points as the prepared
+                # keypoints came from, and all of its depth frames (they still see the cut part).
+                colors = None if source.colors is None else source.colors[rows]
+                source = dataclasses.replace(source, points=source.points[rows], colors=colors)
+            clouds = (source, _fragment(Path(pair.spec.folder), pair.spec.target, None))
         input_seconds = time.perf_counter() - start
         result = register(*clouds, keypoints=kp, descriptors=(pair.desc_source, pair.desc_target), config=config)
         return Estimate(
@@ -248,6 +255,8 @@ REGISTRATION_METHODS: dict[str, tuple[Callable[[PreparedPair], Estimate], str | 
     "ours-no-margin": (_ours(min_margin=None), None),
     "ours-margin-0.3": (_ours(min_margin=0.3, rival_support_ratio=0.85), None),
     "ours-no-thickness": (_ours(min_thickness_factor=None), None),
+    # The planarity test at one voxel: a candidate tuned on the generated rooms' pairs cut apart.
+    "ours-thickness-1.0": (_ours(min_thickness_factor=1.0), None),
     # The margin test's rivals from the source's RANSAC only (before 2026-12-18 16:20).
     "ours-rivals-one-way": (_ours(rivals_both_ways=False), None),
     # The free-space test off, and at 0.05, the bound the generated tuning rooms suggested before

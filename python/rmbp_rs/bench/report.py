@@ -12,6 +12,7 @@ from typing import Any, Callable, Iterable
 
 import numpy as np
 
+from rmbp_rs.bench.cases import APART_DISTANCE, APART_MIN_POINTS, NO_OVERLAP_SPLIT
 from rmbp_rs.bench.runner import read_rows
 from rmbp_rs.bench.suites import RECALL_RE_DEG, RECALL_RMSE, RECALL_TE_M
 
@@ -142,8 +143,9 @@ def _registration(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
             ["method", "registered", "recall (RMSE)", "recall (RE/TE)", "median RE deg", "median TE m", "right / converged", "verdict precision", "median s/pair"],
             table,
         )
+    lines += _no_overlap(ok, methods)
     # Per descriptor: feature-match recall and inlier ratio of the putative set (from our rows).
-    descriptor_rows = [r for r in ok if r["method"] == "ours"]
+    descriptor_rows = [r for r in ok if r["method"] == "ours" and r.get("split") != NO_OVERLAP_SPLIT]
     if descriptor_rows:
         lines += ["### The putative (mutual FPFH) matches every method starts from", ""]
         table = []
@@ -169,6 +171,43 @@ def _registration(rows: list[dict[str, Any]], out_dir: Path) -> list[str]:
         ax.legend()
         lines += [f"![registration recall]({_save(fig, out_dir, 'registration_recall.png')})", ""]
     return lines
+
+
+def _no_overlap(ok: list[dict[str, Any]], methods: list[str]) -> list[str]:
+    """The verdict on pairs that share no surface: every converged result there is wrong."""
+    apart = [r for r in ok if r.get("split") == NO_OVERLAP_SPLIT]
+    if not apart:
+        return []
+    lines = [
+        f"### Pairs that share no surface, {len({r['case'] for r in apart})} pairs",
+        "",
+        f"Every pair of fragments (any overlap) with the source cut to its points farther than {APART_DISTANCE:g} m from the "
+        f"target under the truth, where at least {APART_MIN_POINTS} points remain (`... apart`). No pose is right, so the "
+        "right answer is `converged=False`; a converged result is a wrong pose reported as converged. Our RGB-D fragments "
+        "keep all their depth frames, which still see the part cut away (`ours-no-free-space` reads as for bare clouds). "
+        "Verdict precision over all three groups: right / converged of the two splits above and this one together.",
+        "",
+    ]
+    table = []
+    for method in methods:
+        mine = [r for r in apart if r["method"] == method]
+        if not mine:
+            continue
+        converged = sum(bool(r["converged"]) for r in mine)
+        every = [r for r in ok if r["method"] == method]
+        every_converged = [r for r in every if r["converged"]]
+        right = sum(bool(r["success"]) for r in every_converged)
+        table.append(
+            [
+                method,
+                f"{converged}/{len(mine)}",
+                f"{len(mine) - converged}/{len(mine)}",
+                f"{right}/{len(every_converged)}",
+                right / len(every_converged) if every_converged else None,
+                _median(r["seconds"] for r in mine),
+            ]
+        )
+    return lines + _table(["method", "converged (wrong)", "refused (right)", "right / converged, all groups", "verdict precision, all groups", "median s/pair"], table)
 
 
 def _correspondence_table(ok: list[dict[str, Any]], methods: list[str]) -> list[str]:
@@ -455,7 +494,15 @@ PROVENANCE = """## What the defaults were tuned on
   pair's verdict is not held out from it. On the generated rooms (the tuning data, `benches/tune_verdict.py
   --seeds 1,2,3,4,5,6`, 180 pairs) every right pose's support extends 1.41 voxels or more (165 poses), so no
   threshold up to 1.4 gives up a right pose there; 0.5 is the cautious end of that range, set by the keypoints'
-  spacing (one voxel), not fitted to a pair. On those 180 pairs the margin test gives up 2 right poses (margins
+  spacing (one voxel), not fitted to a pair. `ours-thickness-1.0` is a candidate tuned on the same rooms' pairs
+  cut apart (163 pairs with no shared surface, the tuning counterpart of this report's "Pairs that share no
+  surface"): as bare clouds (`ours-no-free-space`) 34 wrong poses converged there at 0.5 and 22 at 1.0, with
+  none of the 180 overlapping pairs' right poses given up (with the free-space test: 9 and 4); 1.0 rather than
+  the rooms' 1.4 kept clear of the 1.1 voxels this harness's thinnest right pose had shown in an earlier run.
+  Judged here, it refused no more (0.5 refuses all 26 pairs cut apart) and gave up a right 10-30% pose, so it
+  is not the default. This report's 7-Scenes pairs cut apart had been registered once before the candidate,
+  with 0.5 (a scratch run: 1 of 25 wrong poses converged as bare clouds, 0 of 25 as fragments); that run
+  prompted the rooms' pairs cut apart. On those 180 pairs the margin test gives up 2 right poses (margins
   0.094 and 0.124, both in the rooms of seeds 4-6, rendered after the threshold was set): 163 right of 171
   converged, against 165 right of 180 converged without the verdict's tests (165/180 right poses either way).
   The verdict's free-space test (`SolveConfig.max_free_space = 0.15`: at most 15% of each cloud's projections

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from rmbp_rs._core import InvalidInputError
-from rmbp_rs.bench.cases import PairSpec
+from rmbp_rs.bench.cases import NO_OVERLAP_SPLIT, PairSpec
 from rmbp_rs.bench.peers import CORRESPONDENCE_METHODS, REGISTRATION_METHODS, peer_versions
 from rmbp_rs.bench.suites import OUTLIER_KINDS, OUTLIER_METHODS, OUTLIER_RATIOS, OUTLIER_TRUTHS, SUITES, run_task
 
@@ -46,14 +46,16 @@ def _pick(methods: Sequence[str] | None, known: Iterable[str], suite: str) -> li
 
 
 def _quick_pairs(pairs: list[tuple[PairSpec, Path]]) -> list[tuple[PairSpec, Path]]:
-    """A few pairs, both overlap splits where the data has them."""
-    chosen = [next(p for p in pairs if p[0].split == split) for split in ("3DMatch", "3DLoMatch") if any(q[0].split == split for q in pairs)]
-    for pair in pairs:
+    """A few pairs, both overlap splits where the data has them, and one pair that shares no
+    surface (the registration suite's only)."""
+    overlapping = [p for p in pairs if p[0].split != NO_OVERLAP_SPLIT]
+    chosen = [next(p for p in overlapping if p[0].split == split) for split in ("3DMatch", "3DLoMatch") if any(q[0].split == split for q in overlapping)]
+    for pair in overlapping:
         if len(chosen) >= QUICK_PAIRS:
             break
         if pair not in chosen:
             chosen.append(pair)
-    return chosen
+    return chosen + [p for p in pairs if p[0].split == NO_OVERLAP_SPLIT][:1]
 
 
 def plan(
@@ -82,6 +84,9 @@ def plan(
         raise InvalidInputError(f"SUITE: expected one of {', '.join(SUITES)}, got {suite!r}")
     if quick:
         pairs = _quick_pairs(pairs)
+    if suite != "registration":
+        # Pairs that share no surface test a verdict; they have no true match to filter or describe.
+        pairs = [p for p in pairs if p[0].split != NO_OVERLAP_SPLIT]
     tasks: list[dict[str, Any]] = []
 
     def add(case: str, method: str, requires: str | None, payload: dict[str, Any]) -> None:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from rmbp_rs.bench.cases import LABEL_DISTANCE, fragment_points, load_prepared
+from rmbp_rs.bench.cases import LABEL_DISTANCE, NO_OVERLAP_SPLIT, fragment_points, load_prepared
 from rmbp_rs.bench.peers import CORRESPONDENCE_METHODS, REGISTRATION_METHODS, availability
 from rmbp_rs.stress import match_quality, pose_errors, transform_points
 
@@ -123,9 +123,12 @@ def _registration(task: dict[str, Any], row: dict[str, Any]) -> None:
         row.update(_kept_fields(np.asarray(estimate.kept, dtype=bool), labels))
     rmse = pair.rmse(estimate.T_target_source)
     row.update(_pose_fields(estimate.T_target_source, pair.T_truth))
+    if pair.spec.split == NO_OVERLAP_SPLIT:
+        # No pose registers clouds that share no surface, the truth's included (its overlap is 0).
+        row["success_re_te"] = False
     row.update(
         rmse_m=_finite(rmse),
-        success=bool(rmse < RECALL_RMSE),
+        success=bool(rmse < RECALL_RMSE) and pair.spec.split != NO_OVERLAP_SPLIT,
         converged=bool(estimate.converged),
         num_inliers=estimate.num_inliers,
         reason=estimate.reason,

@@ -332,7 +332,12 @@ class SolveConfig:
             that lays the plane onto a plane of the other scan collects support by coincidence,
             wherever it slides or turns it; support that leaves the plane is what ties the pose
             down. 0.5 (default, `DEFAULT_MIN_THICKNESS_FACTOR`): thinner than half the keypoints'
-            own spacing is one plane up to their localisation noise. `None`: no test (the
+            own spacing is one plane up to their localisation noise. 1.0 was tried (the
+            harness's `ours-thickness-1.0`): on the generated rooms' pairs cut apart (no shared
+            surface, `benches/tune_verdict.py`) it refused 12 more of the 34 wrong poses converged
+            there as bare clouds and gave up no right pose; on the harness it refused nothing more
+            (0.5 already refuses all 26 of its pairs cut apart) and gave up a right 10-30% pose, so
+            it is not the default. `None`: no test (the
             thickness is still reported). A scene that is one plane (a wall scanned on its own)
             always fails the test; where the descriptor sees texture (MVDesc), such a pose can be
             right, and a caller who knows the scene is planar turns the test off. Measured effect: see `benches/REPORT.md` (the
