@@ -70,7 +70,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentPar
     d = TrainSettings()
     parser.add_argument("--data", required=True, help="a posed RGB-D sequence folder (7-Scenes layout)")
     parser.add_argument("--frames", type=_frames, required=True, help="START:STOP[:STEP], the frames to train on (every STEP-th: a smaller copy to carry)")
-    parser.add_argument("--out", required=True, help="the weights file to write (.pt); OUT.ckpt and OUT.curve.png beside it")
+    parser.add_argument("--out", required=True, help="the weights file to write (.pt); beside it OUT.ckpt (w.pt.ckpt for w.pt), w.curve.png and w.json")
     parser.add_argument("--dim", type=int, default=32, choices=(32, 128), help="descriptor dimension")
     parser.add_argument(
         "--tower", default="auto", choices=("auto", "light", "tfeat", "matchnet"),

@@ -434,8 +434,8 @@ def train(
     progress: bool = True,
     log: Any = None,
 ) -> dict[str, Any]:
-    """Trains, checkpointing to `OUT.ckpt`, and writes the weights to `out` and the curve to
-    `OUT.curve.png`. Returns the weights file's metadata. `resume` continues from the checkpoint."""
+    """Trains, checkpointing to `OUT.ckpt` (`w.pt.ckpt`), and writes the weights to `out` and the
+    curve beside it, `.pt` replaced by `.curve.png` (`w.curve.png`). Returns the weights file's metadata. `resume` continues from the checkpoint."""
     log = log or (lambda message: print(message, file=sys.stderr))
     out = Path(out)
     checkpoint = out.with_name(out.name + ".ckpt")

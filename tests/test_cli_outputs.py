@@ -414,3 +414,36 @@ def test_register_keeps_the_documented_uses(sequence, clouds, tmp_path, monkeypa
 def test_register_json_to_stdout_still_parses(clouds, capsys):
     assert main(["register", *clouds, "--json", "-", "--voxel-size", "0.1"]) in (0, 1)
     assert "T_target_source" in json.loads(capsys.readouterr().out)
+
+
+# --- 7. what a failure says ----------------------------------------------------------------------
+
+
+def test_register_quiet_still_says_why_it_failed(clouds, capsys):
+    # A planarity bound no support meets: a failure, whose reason --quiet used to drop.
+    assert main(["register", *clouds, "--quiet", "--min-thickness", "1000"]) == 1
+    captured = capsys.readouterr()
+    assert captured.out == "" and captured.err.startswith("rmbp register: FAILED: ") and "lie on one plane" in captured.err
+
+
+def test_demo_stress_json_is_strict_and_its_status_says_whether_it_registered(monkeypatch, capsys):
+    from rmbp_rs.demo import DemoReport
+
+    # RMBP kept fewer than 3 matches: RANSAC did not run, its errors are NaN.
+    report = DemoReport(10000, 1, 1, 0, 0.0, 0.0, float("nan"), float("nan"), 0.1, 0.0, 5)
+    monkeypatch.setattr("rmbp_rs.demo.run_demo", lambda **kwargs: report)
+    assert main(["demo", "--stress", "--json"]) == 1
+    printed = json.loads(capsys.readouterr().out, parse_constant=lambda name: pytest.fail(f"{name} is not JSON"))
+    assert printed["rotation_error_deg"] is None and printed["registered"] is False
+    assert main(["demo", "--stress"]) == 1
+    assert "not run" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("module,extra", [("open3d", "registration"), ("torch", "mvdesc")])
+def test_a_missing_extra_is_named(monkeypatch, capsys, module, extra):
+    def missing(*args, **kwargs):
+        raise ModuleNotFoundError(f"No module named '{module}'", name=module)
+
+    monkeypatch.setattr("rmbp_rs.demo.run_demo", missing)
+    assert main(["demo", "--stress"]) == 2
+    assert f"pip install 'rmbp_rs[{extra}]'" in capsys.readouterr().err

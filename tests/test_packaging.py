@@ -39,7 +39,7 @@ def test_wheel_installs_into_a_fresh_venv(tmp_path):
 
     names = set(zipfile.ZipFile(wheel).namelist())
     # Both packages, and the MVDesc weights the pipeline loads by default, ship in the wheel.
-    for name in ("rmbp_rs/__init__.py", "mvdesc/model.py", "mvdesc/weights/mvdesc-32.pt"):
+    for name in ("rmbp_rs/__init__.py", "rmbp_rs/py.typed", "mvdesc/model.py", "mvdesc/py.typed", "mvdesc/weights/mvdesc-32.pt"):
         assert name in names, name
     code = "import rmbp_rs, mvdesc, numpy as np; m = rmbp_rs.putative_matches(np.eye(3), np.eye(3)); print(len(m))"
     completed = subprocess.run([python, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)

@@ -80,6 +80,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     except EngineFailure as exc:
         print(f"rmbp {args.command}: {exc}", file=sys.stderr)
         return 3
+    except ModuleNotFoundError as exc:
+        # An optional dependency a command needs (the wheel needs NumPy only): say which extra
+        # installs it, instead of a traceback.
+        module = (exc.name or "").split(".")[0]
+        extra = _EXTRAS.get(module)
+        if extra is None:
+            raise
+        print(f"rmbp {args.command}: error: this needs {module}, which is not installed: pip install 'rmbp_rs[{extra}]'", file=sys.stderr)
+        return 2
+
+
+# The optional dependencies' top-level modules and the extra (pyproject.toml) that installs each.
+_EXTRAS = {"open3d": "registration", "matplotlib": "registration", "torch": "mvdesc", "PIL": "mvdesc", "faiss": "bench", "kiss_matcher": "bench", "ray": "ray"}
 
 
 def _discard_stdout() -> None:

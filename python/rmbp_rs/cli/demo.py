@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import time
 from dataclasses import asdict
@@ -104,16 +105,27 @@ def _demo(args: argparse.Namespace) -> int:
             f"true matches, so at most {round(STRESS_TRUE_MATCHES / MIN_INLIER_RATIO):,} matches in all), got {inlier_ratio!r}"
         )
     report = run_demo(inlier_ratio=inlier_ratio, seed=args.seed)
+    # Registered as the field's RE/TE test reads it (15 deg, 0.3 m); the stress set knows its
+    # truth. With fewer than 3 matches kept RANSAC does not run and the errors are NaN.
+    registered = bool(report.rotation_error_deg < 15.0 and report.translation_error < 0.3)
+    status = 0 if registered else 1
     if args.json:
-        print(json.dumps(asdict(report), indent=2))
-        return 0
+        # NaN is not JSON (strict parsers refuse it): an error that was not measured is null.
+        fields = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(report).items()}
+        print(json.dumps({**fields, "registered": registered}, indent=2))
+        return status
     print("rmbp demo: a generated room scanned twice, known transform (35 deg, 0.97 m)")
     print(f"  matches      {report.num_matches} ({report.num_true} true, inlier ratio 1/{report.num_matches / report.num_true:.0f})")
     print(f"  RMBP kept    {report.num_kept} matches, {report.num_kept_true} of them true")
     print(f"               inlier precision {report.inlier_precision:.3f}, inlier recall {report.inlier_recall:.3f}")
     print(f"               {report.rmbp_iterations} iterations, {report.rmbp_seconds * 1e3:.1f} ms")
-    print(f"  RANSAC       rotation error {report.rotation_error_deg:.3f} deg, translation error {report.translation_error * 100:.2f} cm, {report.ransac_seconds * 1e3:.1f} ms")
-    return 0
+    if math.isfinite(report.rotation_error_deg):
+        print(f"  RANSAC       rotation error {report.rotation_error_deg:.3f} deg, translation error {report.translation_error * 100:.2f} cm, {report.ransac_seconds * 1e3:.1f} ms")
+    else:
+        print("  RANSAC       not run: RMBP kept fewer than 3 matches")
+    if not registered:
+        print("  not registered (rotation error < 15 deg and translation error < 0.3 m not met)")
+    return status
 
 
 def _check_workdir(workdir: str | None, png: str | None) -> None:

@@ -122,7 +122,7 @@ def add_register_command(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     parser.add_argument("--png", default=None, metavar="OUT.png", help="write a picture of the alignment and the matches (PNG; the name must end in .png)")
     parser.add_argument("--ply", default=None, metavar="OUT.ply", help="write both clouds aligned, in two colours (binary PLY; the name must end in .ply)")
-    parser.add_argument("--quiet", action="store_true", help="print nothing on success")
+    parser.add_argument("--quiet", action="store_true", help="print nothing on success (a failure's reason goes to standard error)")
     parser.set_defaults(handler=run_register)
     return parser
 
@@ -295,6 +295,9 @@ def run_register(args: argparse.Namespace) -> int:
                     f"(views repeated), {views['0']} in none (left out of the matching)"
                 )
         print("  seconds " + ", ".join(f"{k} {v:.2f}" for k, v in result.timings.items()))
+    elif not result.converged:
+        # --quiet (or the JSON on standard output) prints nothing on success; a failure still says why.
+        print(f"rmbp register: FAILED: {result.reason}", file=sys.stderr)
     return 0 if result.converged else 1
 
 

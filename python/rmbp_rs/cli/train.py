@@ -20,7 +20,7 @@ def add_train_command(subparsers: Any) -> argparse.ArgumentParser:
         "train-mvdesc",
         help="train the MVDesc descriptor on a posed RGB-D sequence",
         description="Trains MVDesc (double-margin contrastive loss, pairs made on the fly) and writes OUT (weights), "
-        "OUT.ckpt (resumable checkpoint), OUT.curve.png (loss and accuracy) and OUT's .json (the training record). "
+        "OUT.ckpt (resumable checkpoint: w.pt.ckpt for --out w.pt), the curve of loss and accuracy (w.curve.png) and the training record (w.json). "
         "Defaults are the paper's optimiser (SGD 1e-4, momentum 0.9, weight decay 5e-4, batch 256).",
     )
     add_train_arguments(parser)
