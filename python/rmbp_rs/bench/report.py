@@ -543,9 +543,11 @@ PROVENANCE = """## What the defaults were tuned on
 - Where the rows of this project's own `benches/REPORT.md` come from (2026-12-18, one machine; a report of other
   runs has its commands above instead): `outliers`, `correspondences` and `hpatches` from the run of
   09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
-  engine that now lands; `speed` from 14:06-14:11, alone, on that engine (with the input check of coordinates
-  above 1e150, which changes no result); `descriptors` computed at 15:42-15:59 and `registration` rerun at 16:38
-  on the code of that session, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
+  engine of that day; `speed` from 21:01-21:06, alone, on the engine that now lands (its changes of that
+  evening, Ctrl-C checks, RANSAC's unit and weight sums, change no result at these scales: a power of two
+  rescales exactly); `registration` from the runs of 20:48 (the peers, on the pairs cut apart too) and
+  20:56 (every `ours` row, rerun once `ours-thickness-1.0` had been judged and left out of the defaults);
+  `descriptors` computed at 15:42-15:59 on the code of that afternoon, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
   stand-ins had come from one seeded stream on both sides, so the k-th unseen keypoints of the two fragments
   matched each other at distance 0: 152 wrong matches of 1,014 on `650->600`; every MVDesc row moved, FPFH's
   did not; the fix follows from the stand-in's stated purpose, no figure was tuned), and (b) reads the planarity
