@@ -144,6 +144,9 @@ def test_match_file_round_trip_is_exact(tmp_path):
     write_match_file(tmp_path / "m.txt", p, q, values)
     back = read_match_file(tmp_path / "m.txt")
     assert np.array_equal(back.points_source, p) and np.array_equal(back.points_target, q) and np.array_equal(back.values, values)
+    # A mask as the values is 0/1 priors.
+    write_match_file(tmp_path / "mask.txt", p[:3], q[:3], np.array([True, False, True]))
+    assert read_match_file(tmp_path / "mask.txt").values.tolist() == [1.0, 0.0, 1.0]
 
 
 @pytest.mark.parametrize(

@@ -441,9 +441,16 @@ def test_demo_stress_json_is_strict_and_its_status_says_whether_it_registered(mo
 
 @pytest.mark.parametrize("module,extra", [("open3d", "registration"), ("torch", "mvdesc")])
 def test_a_missing_extra_is_named(monkeypatch, capsys, module, extra):
+    import importlib.util
+
     def missing(*args, **kwargs):
         raise ModuleNotFoundError(f"No module named '{module}'", name=module)
 
     monkeypatch.setattr("rmbp_rs.demo.run_demo", missing)
+    # Installed here, so a missing module is a broken install, whose traceback stays.
+    with pytest.raises(ModuleNotFoundError):
+        main(["demo", "--stress"])
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == module else find_spec(name, *a))
     assert main(["demo", "--stress"]) == 2
     assert f"pip install 'rmbp_rs[{extra}]'" in capsys.readouterr().err

@@ -196,6 +196,10 @@ import os, signal, sys, threading, time
 import numpy as np
 import rmbp_rs
 
+# Python's own Ctrl-C handler, even where SIGINT came in ignored (a background job of a
+# non-interactive shell, as CI may run the suite), which Python would then leave ignored.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+
 rng = np.random.default_rng(0)
 p, q = rng.uniform(0, 1, (20000, 3)), rng.uniform(0, 1, (20000, 3))
 calls = {
@@ -213,7 +217,7 @@ for name, call in calls.items():
         print(name, "not interrupted")
     except KeyboardInterrupt:
         print(name, "interrupted after", round(time.perf_counter() - start, 3))
-# The engine works on after an interrupt (the stop request is cleared).
+# The engine works on after an interrupt (a call's stop flag is its own).
 found = rmbp_rs.ransac(p[:200], p[:200] + [0.1, 0.0, 0.0], max_correspondence_distance=0.01)
 print("after", found.num_inliers)
 """

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
@@ -141,6 +144,9 @@ def test_numpy_scalars_are_numbers():
     matches = room_matches(0.25)
     assert rmbp_rs.rmbp(matches.points_source, matches.points_target, config=config).num_inliers > 0
     assert rmbp_rs.RansacConfig(confidence=np.float32(0.5), max_iterations=np.uint16(100)).confidence == 0.5
+    # Stored as Python numbers: the config serialises as one given plain numbers does.
+    assert type(config.k) is int and type(config.belief_threshold) is float
+    assert json.loads(json.dumps(dataclasses.asdict(config)))["l"] == 50
     with pytest.raises(rmbp_rs.InvalidInputError, match="RMBPConfig.k: expected an int, got np.True_"):
         rmbp_rs.RMBPConfig(k=np.True_)
     with pytest.raises(rmbp_rs.InvalidInputError, match="RansacConfig.confidence: expected a finite number"):

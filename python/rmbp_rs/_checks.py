@@ -11,7 +11,7 @@ import numbers
 
 from rmbp_rs._core import InvalidInputError
 
-__all__ = ["check_bool", "check_float", "check_int"]
+__all__ = ["check_bool", "check_float", "check_int", "plain_numbers"]
 
 
 # The engine reads counts as 64-bit integers; a larger one failed there with a TypeError or an
@@ -23,7 +23,7 @@ def check_int(owner: str, name: str, value: object, minimum: int, *, optional: b
     if value is None and optional:
         return
     # NumPy's integers are `numbers.Integral` too (np.int64(5) is as good as 5); bools are not ints here.
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or type(value).__name__ == "bool_":
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
         raise InvalidInputError(f"{owner}.{name}: expected an int, got {value!r}")
     if int(value) < minimum:
         raise InvalidInputError(f"{owner}.{name}: expected an int >= {minimum}, got {value!r}")
@@ -45,7 +45,7 @@ def check_float(
     if value is None and optional:
         return
     # Any real number, NumPy's included (np.float32(0.5)); an int beyond float64's range is not finite.
-    if isinstance(value, bool) or not isinstance(value, numbers.Real) or type(value).__name__ == "bool_" or not _finite(value):
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not _finite(value):
         raise InvalidInputError(f"{owner}.{name}: expected a finite number, got {value!r}")
     number = float(value)
     too_low = number <= low if low_open else number < low
@@ -60,6 +60,18 @@ def _finite(value: numbers.Real) -> bool:
         return math.isfinite(value)
     except OverflowError:  # an int too large for a float
         return False
+
+
+def plain_numbers(config: object) -> None:
+    """Stores a frozen dataclass's NumPy numbers as Python's (np.int64(5) as 5), so that the
+    config prints, compares and serialises to JSON as one given plain numbers would."""
+    for name, value in vars(config).items():
+        if isinstance(value, bool) or type(value) in (int, float):
+            continue
+        if isinstance(value, numbers.Integral):
+            object.__setattr__(config, name, int(value))
+        elif isinstance(value, numbers.Real):
+            object.__setattr__(config, name, float(value))
 
 
 def check_bool(owner: str, name: str, value: object) -> None:

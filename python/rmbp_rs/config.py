@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from rmbp_rs._checks import check_bool as _check_bool
 from rmbp_rs._checks import check_float as _check_float
 from rmbp_rs._checks import check_int as _check_int
+from rmbp_rs._checks import plain_numbers as _plain_numbers
 from rmbp_rs._core import InvalidInputError
 
 __all__ = ["RMBPConfig", "RansacConfig"]
@@ -183,6 +184,7 @@ class RMBPConfig:
         _check_int(owner, "far_exact_below", self.far_exact_below, 0)
         if self.k is not None and self.l is not None and self.l < self.k:
             raise InvalidInputError(f"RMBPConfig.l: expected l >= k = {self.k}, got {self.l!r}")
+        _plain_numbers(self)
 
 
 @dataclass(frozen=True)
@@ -221,3 +223,4 @@ class RansacConfig:
         _check_bool(owner, "refit", self.refit)
         _check_float(owner, "edge_length_ratio", self.edge_length_ratio, low=0.0, high=1.0, low_open=True, optional=True)
         _check_int(owner, "num_hypotheses", self.num_hypotheses, 1)
+        _plain_numbers(self)

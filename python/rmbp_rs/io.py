@@ -62,6 +62,8 @@ def format_match_file(points_source: NDArray[np.float64], points_target: NDArray
     if target.shape != source.shape:
         raise InvalidInputError(f"points_target: expected shape {source.shape} like points_source, got {target.shape}")
     value = np.asarray(values)
+    if value.dtype.kind in "biu":
+        value = value.astype(np.float64)  # a mask or 0/1 priors, written as the reader reads them back
     if value.size == len(source):
         value = value.reshape(-1)  # a column (N, 1) as well as a vector
     value = as_float_vector("values", value, length=len(source), low=-np.inf, high=np.inf)
@@ -79,5 +81,5 @@ def write_match_file(
     """Writes a match file atomically (never replacing a path in `protect`). The values are
     priors or beliefs, so they must lie in [0, 1] (what `rmbp filter` takes as priors)."""
     text = format_match_file(points_source, points_target, values)
-    as_float_vector("values", np.asarray(values).reshape(-1), length=len(np.asarray(points_source)), low=0.0, high=1.0)
+    as_float_vector("values", np.asarray(values, dtype=np.float64).reshape(-1), length=len(np.asarray(points_source)), low=0.0, high=1.0)
     write_atomically(path, text, protect=protect)

@@ -32,6 +32,7 @@
 //! With fewer than two targets the second-nearest distance is `+inf`, so Lowe's test passes (the
 //! single target is not ambiguous); rows whose two nearest distances are both 0 fail it.
 
+use crate::cancel::Stop;
 use crate::EngineError;
 use rayon::prelude::*;
 
@@ -115,9 +116,12 @@ pub fn putative_matches(
             });
         }
     }
-    let nn = nearest_neighbors(source, target, dim, options.mutual, options.ratio.is_some(), Isa::detect());
-    // A stop cuts the product short and leaves placeholder neighbours (see `nearest_distinct`).
-    crate::cancel::check()?;
+    // Taken here, on the call's thread, for the product's parallel tiles.
+    let stop = crate::cancel::Stop::current();
+    let nn = nearest_neighbors(source, target, dim, options.mutual, options.ratio.is_some(), Isa::detect(), &stop);
+    // A stop cuts the product short and leaves placeholder neighbours (see `nearest_distinct`);
+    // the flag is never cleared during a call, so this reads what the tiles read.
+    stop.check()?;
     let mut out = Matches::default();
     for (i, row) in nn.rows.iter().enumerate() {
         if options.mutual && nn.cols[row.j1 as usize] != i as u32 {
@@ -503,10 +507,11 @@ fn nearest_neighbors(
     want_cols: bool,
     want_second: bool,
     isa: Isa,
+    stop: &Stop,
 ) -> NearestNeighbors {
     let (groups_s, groups_t) = (Groups::of(source, dim), Groups::of(target, dim));
     if groups_s.is_none() && groups_t.is_none() {
-        return nearest_distinct(source, target, dim, want_cols, want_second, isa);
+        return nearest_distinct(source, target, dim, want_cols, want_second, isa, stop);
     }
     let distinct_s = groups_s.as_ref().map(|g| g.distinct_rows(source, dim));
     let distinct_t = groups_t.as_ref().map(|g| g.distinct_rows(target, dim));
@@ -517,6 +522,7 @@ fn nearest_neighbors(
         want_cols,
         want_second,
         isa,
+        stop,
     );
     // Back to rows: a group stands for its first row (the lowest index of equal distances); a
     // repeated nearest target group also supplies the second nearest, at the same distance.
@@ -555,6 +561,7 @@ fn nearest_distinct(
     want_cols: bool,
     want_second: bool,
     isa: Isa,
+    stop: &Stop,
 ) -> NearestNeighbors {
     let n_s = source.len() / dim;
     let n_t = target.len() / dim;
@@ -588,8 +595,8 @@ fn nearest_distinct(
     // they are contiguous, so its packing is a vector copy instead of a strided gather (which
     // cost ~15% of the product at dim 128).
     let target_t = transpose(target, dim);
-    let (row_cand, col_cand) = candidates(source, &target_t, dim, &ns, &nt, want_cols, isa);
-    if crate::cancel::stop_requested() {
+    let (row_cand, col_cand) = candidates(source, &target_t, dim, &ns, &nt, want_cols, isa, stop);
+    if stop.requested() {
         // The product was cut short (Ctrl-C): placeholders of the right shape, which the caller
         // discards, instead of re-ranking (and scanning for) candidates that were never found.
         let rows = vec![RowNn { j1: 0, d1: 0.0, d2: 0.0 }; n_s];
@@ -675,6 +682,7 @@ fn transpose(values: &[f32], dim: usize) -> Vec<f32> {
 
 /// Pass 1: the approximate candidates of every source row and (when `want_cols`) target column.
 /// `target_t` is the target transposed (dim x n_t).
+#[allow(clippy::too_many_arguments)]
 fn candidates(
     source: &[f32],
     target_t: &[f32],
@@ -683,6 +691,7 @@ fn candidates(
     nt: &[f32],
     want_cols: bool,
     isa: Isa,
+    stop: &Stop,
 ) -> (Vec<RowTop>, Vec<ColTop>) {
     let n_s = ns.len();
     let n_t = nt.len();
@@ -706,7 +715,7 @@ fn candidates(
     let n_threads = rayon::current_num_threads();
     let slots: Vec<std::sync::Mutex<Option<Worker>>> = (0..=n_threads).map(|_| Default::default()).collect();
     row_part.par_chunks_mut(TILE_ROWS).enumerate().for_each(|(task, rows_top)| {
-        if crate::cancel::stop_requested() {
+        if stop.requested() {
             return; // Ctrl-C: the caller discards the candidates
         }
         let slot = rayon::current_thread_index().filter(|&t| t < n_threads).unwrap_or(n_threads);
@@ -1352,7 +1361,7 @@ mod tests {
             let runs: Vec<_> = Isa::all_supported()
                 .into_iter()
                 .map(|isa| {
-                    let nn = nearest_neighbors(s, t, *dim, true, true, isa);
+                    let nn = nearest_neighbors(s, t, *dim, true, true, isa, &Stop::default());
                     (nn.rows, nn.cols, nn.fallbacks)
                 })
                 .collect();
@@ -1428,15 +1437,15 @@ mod tests {
     fn fallbacks_are_rare_on_random_data_and_happen_on_ties() {
         let mut rng = Rng(5);
         let (s, t) = (normalised(&mut rng, 600, 32), normalised(&mut rng, 1200, 32));
-        assert_eq!(nearest_neighbors(&s, &t, 32, true, true, Isa::detect()).fallbacks, 0);
+        assert_eq!(nearest_neighbors(&s, &t, 32, true, true, Isa::detect(), &Stop::default()).fallbacks, 0);
         let (s, t) = (normalised(&mut rng, 300, 128), normalised(&mut rng, 300, 128));
-        assert_eq!(nearest_neighbors(&s, &t, 128, true, true, Isa::detect()).fallbacks, 0);
+        assert_eq!(nearest_neighbors(&s, &t, 128, true, true, Isa::detect(), &Stop::default()).fallbacks, 0);
         // Five identical targets, not grouped: the 4 row candidates cannot be certified.
         let s = integers(&mut rng, 50, 4, 2);
         let t = [1.0f32, 2.0, 0.0, -1.0].repeat(5);
-        assert!(nearest_distinct(&s, &t, 4, true, true, Isa::detect()).fallbacks >= 50);
+        assert!(nearest_distinct(&s, &t, 4, true, true, Isa::detect(), &Stop::default()).fallbacks >= 50);
         // Grouped (what `putative_matches` does), they are one target and nothing falls back.
-        assert_eq!(nearest_neighbors(&s, &t, 4, true, true, Isa::detect()).fallbacks, 0);
+        assert_eq!(nearest_neighbors(&s, &t, 4, true, true, Isa::detect(), &Stop::default()).fallbacks, 0);
     }
 
     #[test]
@@ -1456,7 +1465,7 @@ mod tests {
         // At most the zero source row, whose distances to unit targets are all 1 within rounding
         // (a genuine near-tie: the bound rightly refuses to certify it), and likewise the zero
         // target column.
-        assert!(nearest_neighbors(&s, &t, 33, true, true, Isa::detect()).fallbacks <= 2);
+        assert!(nearest_neighbors(&s, &t, 33, true, true, Isa::detect(), &Stop::default()).fallbacks <= 2);
     }
 
     #[test]

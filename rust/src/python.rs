@@ -8,6 +8,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
+use std::sync::Arc;
 use std::time::Duration;
 
 use numpy::ndarray::{Array2, Array3, ArrayView2};
@@ -76,74 +77,71 @@ const ENGINE_STACK: usize = 16 << 20;
 /// Releases the GIL, runs `work` (catching any panic so that it never reaches Python), and maps
 /// engine errors to `InvalidInputError`.
 ///
-/// With `interruptible`, `work` runs on a thread of its own while this thread waits and, every
-/// [`SIGNAL_POLL`], lets Python run its signal handlers: on Ctrl-C (`KeyboardInterrupt`, main
-/// thread only) it asks the engine to stop ([`cancel::request_stop`]), waits for it, and raises
-/// the interrupt. Before, the GIL-free call ran to its end first (a minute for a 10M-hypothesis
-/// RANSAC on noise). The thread costs about 65 us a call here (a 50-match RANSAC took 33 us, then
-/// 100), so calls whose size bounds their time to a few tens of milliseconds
-/// ([`interruptible`] says no) run on this thread as before.
+/// With `interruptible`, `work` runs on a thread of its own, with a stop flag of its own
+/// ([`cancel::with_stop_flag`]), while this thread waits and, every [`SIGNAL_POLL`], lets Python
+/// run its signal handlers: on Ctrl-C (`KeyboardInterrupt`, main thread only) it sets the flag,
+/// waits for the engine to stop at its next check, and raises the interrupt. Before, the GIL-free
+/// call ran to its end first (a minute for a 10M-hypothesis RANSAC on noise). The flag is this
+/// call's alone: calls in other threads run on. The thread costs about 65 us a call here (a
+/// 50-match RANSAC took 33 us, then 100), so calls whose size bounds their time to a few
+/// milliseconds ([`interruptible`] says no) run on this thread as before, without a flag.
 fn call_engine<T: Send>(
     py: Python<'_>,
     interruptible: bool,
     work: impl FnOnce() -> Result<T, EngineError> + Send,
 ) -> PyResult<T> {
-    if !interruptible {
-        let outcome = py.detach(|| run_parallel(|| catch_unwind(AssertUnwindSafe(work))));
-        return match outcome {
-            Ok(Ok(value)) => Ok(value),
-            Ok(Err(error)) => Err(to_py_err(py, error)),
-            Err(panic) => Err(internal_error(&panic_text(&*panic))),
-        };
-    }
     let mut interrupt: Option<PyErr> = None;
-    let outcome = py.detach(|| {
-        std::thread::scope(|scope| {
-            let (done, finished) = mpsc::channel::<()>();
-            let worker = std::thread::Builder::new().name("rmbp_rs engine".into()).stack_size(ENGINE_STACK).spawn_scoped(
-                scope,
-                move || {
-                    let outcome = run_parallel(|| catch_unwind(AssertUnwindSafe(work)));
-                    let _ = done.send(());
-                    outcome
-                },
-            );
-            let worker = match worker {
-                Ok(worker) => worker,
-                Err(error) => return Err(format!("could not start the engine's thread: {error}")),
-            };
-            loop {
-                match finished.recv_timeout(SIGNAL_POLL) {
-                    Ok(()) | Err(RecvTimeoutError::Disconnected) => break,
-                    Err(RecvTimeoutError::Timeout) if interrupt.is_none() => {
-                        if let Err(error) = Python::attach(|py| py.check_signals()) {
-                            interrupt = Some(error);
-                            cancel::request_stop();
-                        }
-                    }
-                    Err(RecvTimeoutError::Timeout) => {}
-                }
-            }
-            let joined = worker.join();
-            if interrupt.is_some() {
-                cancel::clear_stop();
-            }
-            joined.map_err(|panic| panic_text(&*panic))
-        })
-    });
+    let outcome = if interruptible {
+        py.detach(|| run_watched(work, &mut interrupt))
+    } else {
+        Ok(py.detach(|| run_parallel(|| catch_unwind(AssertUnwindSafe(work)))))
+    };
     // The signal was taken from Python's queue: it must be raised, whatever the engine returned.
     if let Some(error) = interrupt {
         return Err(error);
     }
     match outcome {
         Ok(Ok(Ok(value))) => Ok(value),
-        Ok(Ok(Err(EngineError::Interrupted))) => {
-            Err(PyKeyboardInterrupt::new_err("an engine call in another thread was interrupted (Ctrl-C stops every call in flight)"))
-        }
+        // Only a flag this call set stops it, and then `interrupt` holds the signal's error.
+        Ok(Ok(Err(EngineError::Interrupted))) => Err(PyKeyboardInterrupt::new_err("interrupted")),
         Ok(Ok(Err(error))) => Err(to_py_err(py, error)),
         Ok(Err(panic)) => Err(internal_error(&panic_text(&*panic))),
         Err(what) => Err(internal_error(&what)),
     }
+}
+
+type Caught<T> = std::thread::Result<Result<T, EngineError>>;
+
+/// `work` on a thread of its own with a stop flag, this thread polling for signals (GIL released
+/// by the caller). `interrupt` receives the signal's error, if one came.
+fn run_watched<T: Send>(work: impl FnOnce() -> Result<T, EngineError> + Send, interrupt: &mut Option<PyErr>) -> Result<Caught<T>, String> {
+    let flag = Arc::new(AtomicBool::new(false));
+    std::thread::scope(|scope| {
+        let (done, finished) = mpsc::channel::<()>();
+        let worker_flag = flag.clone();
+        let worker = std::thread::Builder::new().name("rmbp_rs engine".into()).stack_size(ENGINE_STACK).spawn_scoped(scope, move || {
+            let outcome = run_parallel(|| cancel::with_stop_flag(worker_flag, || catch_unwind(AssertUnwindSafe(work))));
+            let _ = done.send(());
+            outcome
+        });
+        let worker = match worker {
+            Ok(worker) => worker,
+            Err(error) => return Err(format!("could not start the engine's thread: {error}")),
+        };
+        loop {
+            match finished.recv_timeout(SIGNAL_POLL) {
+                Ok(()) | Err(RecvTimeoutError::Disconnected) => break,
+                Err(RecvTimeoutError::Timeout) if interrupt.is_none() => {
+                    if let Err(error) = Python::attach(|py| py.check_signals()) {
+                        *interrupt = Some(error);
+                        flag.store(true, Ordering::SeqCst);
+                    }
+                }
+                Err(RecvTimeoutError::Timeout) => {}
+            }
+        }
+        worker.join().map_err(|panic| panic_text(&*panic))
+    })
 }
 
 /// Whether a call is worth an interruptible run: `work` counts its elementary steps (point

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import sys
+import importlib.util
 from importlib import import_module
 
 from rmbp_rs import TYPE_CHECKING
@@ -84,8 +85,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # An optional dependency a command needs (the wheel needs NumPy only): say which extra
         # installs it, instead of a traceback.
         module = (exc.name or "").split(".")[0]
-        extra = _EXTRAS.get(module)
-        if extra is None:
+        extra = "bench" if args.command == "bench" else _EXTRAS.get(module)
+        # Only a module that is not there at all: a broken install, or a missing submodule of
+        # one that is, is not a missing extra and keeps its traceback.
+        if module not in _EXTRAS or extra is None or importlib.util.find_spec(module) is not None:
             raise
         print(f"rmbp {args.command}: error: this needs {module}, which is not installed: pip install 'rmbp_rs[{extra}]'", file=sys.stderr)
         return 2
