@@ -543,9 +543,9 @@ PROVENANCE = """## What the defaults were tuned on
 - Where the rows of this project's own `benches/REPORT.md` come from (2026-12-18, one machine; a report of other
   runs has its commands above instead): `outliers`, `correspondences` and `hpatches` from the run of
   09:56-10:30, their rows of the methods that use the engine's far-radius estimate rerun at 11:35-12:02 on the
-  engine of that day; `speed` from 21:01-21:06, alone, on the engine that now lands (its changes of that
-  evening, Ctrl-C checks, RANSAC's unit and weight sums, change no result at these scales: a power of two
-  rescales exactly); `registration` from the runs of 20:48 (the peers, on the pairs cut apart too) and
+  engine of that day; `speed` from 21:01-21:06, alone, on the engine that now lands but for the per-call stop
+  flags a review asked for afterwards (bookkeeping only; the evening's changes, Ctrl-C checks, RANSAC's unit
+  and weight sums, change no result at these scales: a power of two rescales exactly); `registration` from the runs of 20:48 (the peers, on the pairs cut apart too) and
   20:56 (every `ours` row, rerun once `ours-thickness-1.0` had been judged and left out of the defaults);
   `descriptors` computed at 15:42-15:59 on the code of that afternoon, which (a) gives a keypoint no frame sees an MVDesc stand-in that cannot enter a mutual match (the
   stand-ins had come from one seeded stream on both sides, so the k-th unseen keypoints of the two fragments
