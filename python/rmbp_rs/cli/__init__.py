@@ -18,9 +18,9 @@ output closed early (`EXIT_BROKEN_PIPE`).
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
-import importlib.util
 from importlib import import_module
 
 from rmbp_rs import TYPE_CHECKING
@@ -85,7 +85,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         # An optional dependency a command needs (the wheel needs NumPy only): say which extra
         # installs it, instead of a traceback.
         module = (exc.name or "").split(".")[0]
-        extra = "bench" if args.command == "bench" else _EXTRAS.get(module)
+        extra = _EXTRAS.get(module)
+        if args.command == "bench" and extra not in (None, "ray"):
+            extra = "bench"  # the harness's extra has every peer
         # Only a module that is not there at all: a broken install, or a missing submodule of
         # one that is, is not a missing extra and keeps its traceback.
         if module not in _EXTRAS or extra is None or importlib.util.find_spec(module) is not None:
