@@ -172,9 +172,9 @@ def _read_cloud(path: Path) -> NDArray[np.float64]:
     return points
 
 
-def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path | None = None) -> list[PairSpec]:
-    """Every pair with ground-truth overlap above 10% in the given data, with its split, then the
-    `NoOverlap` pairs cut from every pair of fragments (any overlap) of each dataset."""
+def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path | None = None, cut_apart: bool = True) -> list[PairSpec]:
+    """Every pair with ground-truth overlap above 10% in the given data, with its split, then (with
+    `cut_apart`) the `NoOverlap` pairs cut from every pair of fragments (any overlap) of each dataset."""
     from rmbp_rs.fragments import fragment_ground_truth
     from rmbp_rs.pipeline import read_3dmatch_log
 
@@ -200,7 +200,8 @@ def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path |
                 if split is not None:
                     pairs.append(pair)
                 apart.append(pair)
-            pairs += [p for p in (_apart_pair(s, clouds[s.source], clouds[s.target]) for s in apart) if p is not None]
+            if cut_apart:
+                pairs += [p for p in (_apart_pair(s, clouds[s.source], clouds[s.target]) for s in apart) if p is not None]
             continue
         from rmbp_rs.sequence import RGBDSequence
 
@@ -221,8 +222,9 @@ def discover_pairs(specs: tuple[str, ...], *, data_root: Path, cache_dir: Path |
             if split is not None:
                 pairs.append(pair)
             apart.append(pair)
-        points = {first: np.asarray(fragment.points, dtype=np.float64) for first, fragment in fragments.items()}
-        pairs += [p for p in (_apart_pair(s, points[s.source], points[s.target]) for s in apart) if p is not None]
+        if cut_apart:
+            points = {first: np.asarray(fragment.points, dtype=np.float64) for first, fragment in fragments.items()}
+            pairs += [p for p in (_apart_pair(s, points[s.source], points[s.target]) for s in apart) if p is not None]
     return pairs
 
 

@@ -176,10 +176,9 @@ def run_bench(args: argparse.Namespace) -> int:
                 f"--data: {training!r} reads 7-Scenes redkitchen frames 0-599, reserved as MVDesc training data; "
                 "evaluate on frames 600-999 (or pass --allow-training-frames for a figure that is not a result)"
             )
-        pairs = discover_pairs(specs, data_root=root)
-        if "registration" not in suites:
-            pairs = [pair for pair in pairs if pair.split != NO_OVERLAP_SPLIT]  # only the verdict's test uses them
-        if not pairs:
+        # Only the registration suite registers pairs cut apart (the verdict's test).
+        pairs = discover_pairs(specs, data_root=root, cut_apart="registration" in suites)
+        if not any(pair.split != NO_OVERLAP_SPLIT for pair in pairs):
             raise InvalidInputError(f"--data: {list(specs)} hold no pair with ground-truth overlap above 10%")
         if args.quick:
             # Only the pairs the quick subset will use are prepared (one pair can take a minute);
