@@ -354,10 +354,12 @@ def prepare_pair(pair: PairSpec, out_dir: Path, *, voxel_size: float, cache_dir:
     path = pair_cache_path(out_dir, pair, voxel_size)
     if path.is_file():
         return path
-    points_source, down_s, kp_s, desc_s, sec_s = _side(pair.kind, pair.folder, pair.source, voxel_size, cache_dir)
     rows_kept = source_rows(pair, cache_dir)
-    if rows_kept is not None:
-        points_source = points_source[rows_kept]
+    if rows_kept is None:
+        points_source, down_s, kp_s, desc_s, sec_s = _side(pair.kind, pair.folder, pair.source, voxel_size, cache_dir)
+    else:
+        # A pair cut apart: only the kept points are described (not the whole source, then again).
+        points_source = fragment_points(pair.kind, pair.folder, pair.source, cache_dir)[rows_kept]
         down_s, kp_s, desc_s, sec_s = _features(points_source, voxel_size)
     points_target, down_t, kp_t, desc_t, sec_t = _side(pair.kind, pair.folder, pair.target, voxel_size, cache_dir)
     mutual = putative_matches(desc_s, desc_t, mutual=True)
